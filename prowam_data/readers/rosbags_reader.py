@@ -1,0 +1,172 @@
+"""ROS1 bags and rosbag2 directories (sqlite3 or mcap storage, possibly split) via rosbags.
+
+rosbags' low-level readers are used rather than ``rosbags.highlevel.AnyReader``:
+AnyReader parses every embedded message definition on open, so a single definition it
+cannot parse (e.g. a service event type) makes the whole bag unreadable; it tells ROS1
+from ROS2 by the ``.bag`` suffix; and rosbag2's directory reader pairs storage and
+metadata.yaml connections by QoS too, which silently drops every message of bags whose
+metadata.yaml spells QoS differently from the storage file. Here types are parsed only
+for the topics read, ROS1/ROS2 is decided by content, and each storage file is read on
+its own and merged in time order.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import defaultdict
+from collections.abc import Iterator
+from functools import partial
+from pathlib import Path
+
+from rosbags.interfaces import Connection, MessageDefinitionFormat
+from rosbags.interfaces.typing import Typesdict
+from rosbags.rosbag1 import Reader as Reader1
+from rosbags.rosbag1 import ReaderError as Reader1Error
+from rosbags.rosbag2 import Reader as Reader2
+from rosbags.rosbag2 import ReaderError as Reader2Error
+from rosbags.typesys import (
+    Stores,
+    TypesysError,
+    get_types_from_idl,
+    get_types_from_msg,
+    get_typestore,
+)
+from rosbags.typesys.store import Typestore
+from ruamel.yaml import YAML
+
+try:
+    from compression import zstd  # Python >= 3.14
+except ImportError:
+    from backports import zstd
+
+from prowam_data.readers.base import LogReader, RawMessage
+from prowam_data.readers.errors import ReaderError, brief
+
+# Used for rosbag2 topics whose storage carries no message definition (Humble and older).
+DEFAULT_ROS2_STORE = Stores.ROS2_HUMBLE
+_IDL_SEP = "=" * 80 + "\n"
+
+
+def _embedded_types(conn: Connection) -> Typesdict:
+    """Parse the message definition stored with a connection (ROS1 msg, ROS2 msg or IDL)."""
+    data = conn.msgdef.data
+    if conn.msgdef.format == MessageDefinitionFormat.MSG:
+        return get_types_from_msg(data, conn.msgtype)
+    types: Typesdict = {}
+    if data.startswith(f"{_IDL_SEP}IDL: "):  # several IDL files, each after a header line
+        parts = [p.split("\n", 1)[1] for p in data.split(_IDL_SEP)[1:]]
+    else:
+        parts = [data]
+    for idl in parts:
+        types.update(get_types_from_idl(idl))
+    return types
+
+
+class RosbagsReader(LogReader):
+    """A ROS1 bag file or a rosbag2 directory."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self._ros1 = self.path.is_file()
+        try:
+            self._bag: Reader1 | Reader2 = (Reader1 if self._ros1 else Reader2)(self.path)
+            self._bag.open()
+        except (Reader1Error, Reader2Error, OSError, UnicodeDecodeError) as err:
+            kind = "truncated, unindexed or corrupt ROS1 bag" if self._ros1 else "bad rosbag2 bag"
+            raise ReaderError(f"{self.path}: {kind} (rosbags: {brief(err)})") from err
+        if self._ros1:
+            self.format = "ros1"
+        else:
+            info = YAML(typ="safe").load((self.path / "metadata.yaml").read_text())
+            self.format = f"ros2-{info['rosbag2_bagfile_information']['storage_identifier']}"
+        self._times: dict[str, tuple[int, int]] | None = None
+        self._closed = False
+
+    def _catalog(self) -> dict[str, str]:
+        return {c.topic: c.msgtype for c in self._bag.connections}
+
+    def _stats(self) -> dict[str, tuple[int, int | None, int | None]]:
+        counts: dict[str, int] = defaultdict(int)
+        for conn in self._bag.connections:
+            counts[conn.topic] += conn.msgcount
+        times = self._first_last()
+        return {t: (n, *times.get(t, (None, None))) for t, n in counts.items()}
+
+    def _first_last(self) -> dict[str, tuple[int, int]]:
+        """First/last receive time per topic: from the index for ROS1, one raw pass for ROS2."""
+        if self._times is None:
+            if isinstance(self._bag, Reader1):
+                stamps = [
+                    (c.topic, idx[0].time, idx[-1].time)
+                    for c in self._bag.connections
+                    if (idx := self._bag.indexes[c.id])
+                ]
+            else:
+                stamps = [(c.topic, t, t) for c, t, _ in self._raw(set(self._catalog()))]
+            times: dict[str, tuple[int, int]] = {}
+            for topic, first, last in stamps:
+                old = times.get(topic, (first, last))
+                times[topic] = (min(old[0], first), max(old[1], last))
+            self._times = times
+        return self._times
+
+    def _connections(self, topics: set[str]) -> list[Connection]:
+        """Connections of ``topics``; for rosbag2 those of the storage files (they carry
+        the message definitions and are what the storage readers accept)."""
+        if isinstance(self._bag, Reader1):
+            conns = self._bag.connections
+        else:
+            conns = [c for s in self._bag.storage.storages for c in s.connections]  # type: ignore[attr-defined]
+        return [c for c in conns if c.topic in topics]
+
+    def _raw(self, topics: set[str]) -> Iterator[tuple[Connection, int, bytes]]:
+        """(connection, t_ns, raw bytes) in time order, merged over rosbag2 storage files."""
+        conns = self._connections(topics)
+        try:
+            if isinstance(self._bag, Reader1):
+                yield from self._bag.messages(conns)
+                return
+            streams = [
+                storage.messages(picked)
+                for storage in self._bag.storage.storages  # type: ignore[attr-defined]
+                if (picked := [c for c in conns if c.owner is storage])
+            ]
+            unzip = self._bag.compression_mode == "message"
+            for conn, t_ns, data in heapq.merge(*streams, key=lambda m: m[1]):
+                yield conn, t_ns, zstd.decompress(data) if unzip else data
+        except (Reader1Error, Reader2Error) as err:
+            raise ReaderError(f"{self.path}: cannot read messages (rosbags: {brief(err)})") from err
+
+    def _typestore(self, conns: list[Connection]) -> Typestore:
+        """Types for ``conns`` only: embedded definitions, else the default ROS2 store."""
+        store = get_typestore(Stores.EMPTY)
+        try:
+            for conn in conns:
+                if conn.msgdef.format != MessageDefinitionFormat.NONE:
+                    store.register(_embedded_types(conn))
+            if any(c.msgtype not in store.fielddefs for c in conns):
+                default = get_typestore(DEFAULT_ROS2_STORE).fielddefs
+                store.register({k: v for k, v in default.items() if k not in store.fielddefs})
+        except TypesysError as err:
+            names = ", ".join(sorted({c.topic for c in conns}))
+            raise ReaderError(f"{self.path}: cannot build message types for {names} (rosbags: {brief(err)})") from err
+        return store
+
+    def _stream(self, topics: set[str]) -> Iterator[RawMessage]:
+        store = self._typestore(self._connections(topics))
+        deserialize = store.deserialize_ros1 if self._ros1 else store.deserialize_cdr
+        return (
+            (conn.topic, conn.msgtype, t_ns, partial(deserialize, data, conn.msgtype))
+            for conn, t_ns, data in self._raw(topics)
+        )
+
+    def metadata(self) -> dict[str, str]:
+        if isinstance(self._bag, Reader1):
+            return {}
+        custom = self._bag.storage.metadata.custom  # type: ignore[attr-defined]
+        return {str(k): str(v) for k, v in (custom or {}).items()}
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._bag.close()
