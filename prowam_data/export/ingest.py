@@ -1,0 +1,363 @@
+"""``prowam ingest``: logs -> one LeRobot v3.0 dataset, crash-safe and resumable.
+
+Layout while running (``OUT`` is the requested output directory)::
+
+    .OUT.lock                     flock: one writer per output; a killed run holds nothing
+    .OUT.prowam-ingest/           work directory, kept until the dataset is in place
+        plan.json                 inputs, their sha256 and the mapping (resume checks them)
+        shards/000003.tmp/        one-episode LeRobot dataset being written
+        shards/000003/            ... renamed once finalized (complete by construction)
+        aggregate.tmp/            LeRobot's aggregate_datasets of every shard
+    OUT/                          appears by one rename, finished and valid
+
+LeRobot's parquet files are invalid until ``finalize()``, so a dataset is never
+resumed in place: each episode is its own finalized shard, and ``--resume`` only
+redoes shards that were not renamed into place. A kill at any point leaves either
+no ``OUT`` or the previous one.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from prowam_data import __version__
+from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE, PROWAM_META_VERSION
+from prowam_data.export.episode import EpisodeError, iter_frames, read_episode
+from prowam_data.export.lerobot_export import write_episode_dataset
+from prowam_data.mapping import Mapping, MappingError
+from prowam_data.mapping.config import NAME_RE
+from prowam_data.meta import write_json_atomic
+from prowam_data.readers import ReaderError, find_logs, open_log
+from prowam_data.sync import SyncError
+
+logger = logging.getLogger(__name__)
+
+SHARD_META = "prowam_shard.json"
+
+
+class IngestError(RuntimeError):
+    """An ingest that cannot go on; the message is one line naming the file and the problem."""
+
+
+@dataclass
+class IngestOptions:
+    out: Path
+    repo_id: str = ""  # default: local/<OUT name>
+    workers: int = 1
+    resume: bool = False
+    skip_bad: bool = False
+    overwrite: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        if not self.repo_id:
+            self.repo_id = f"{DEFAULT_REPO_PREFIX}/{self.out.name}"
+        parts = self.repo_id.split("/")
+        if len(parts) > 2 or not all(NAME_RE.match(p) for p in parts):
+            raise IngestError(f"--repo-id {self.repo_id!r}: expected NAME or OWNER/NAME with [A-Za-z0-9_.-]")
+        if self.workers < 1:
+            raise IngestError(f"--workers {self.workers}: must be >= 1")
+
+
+@dataclass
+class IngestReport:
+    out: Path
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    skipped: list[dict[str, str]] = field(default_factory=list)
+    resumed: int = 0  # shards found complete and not redone
+    seconds: float = 0.0
+
+    @property
+    def frames(self) -> int:
+        return sum(int(e["frames"]) for e in self.episodes)
+
+
+def work_dir_for(out: Path) -> Path:
+    return out.parent / f".{out.name}.prowam-ingest"
+
+
+def lock_path_for(out: Path) -> Path:
+    return out.parent / f".{out.name}.lock"
+
+
+def file_digests(log: Path) -> list[dict[str, Any]]:
+    """sha256 and size of a log file, or of every file of a bag directory."""
+    files = sorted(p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
+    out = []
+    for p in files:
+        if p.name.endswith(("-wal", "-shm")):  # sqlite side files come and go
+            continue
+        h = hashlib.sha256()
+        with p.open("rb") as fh:
+            for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                h.update(block)
+        out.append(
+            {
+                "file": str(p.relative_to(log) if log.is_dir() else p.name),
+                "sha256": h.hexdigest(),
+                "bytes": p.stat().st_size,
+            }
+        )
+    return out
+
+
+@contextlib.contextmanager
+def output_lock(out: Path) -> Iterator[None]:
+    """Refuse a second prowam process writing ``out`` (released by the kernel on kill)."""
+    path = lock_path_for(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fh = path.open("a+")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            fh.seek(0)
+            holder = fh.read().strip() or "?"
+            raise IngestError(f"{out}: another prowam process (pid {holder}) is writing this output") from err
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        yield
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+    finally:
+        fh.close()
+
+
+def shard_name(index: int) -> str:
+    return f"{index:06d}"
+
+
+def ingest_one(index: int, source: Path, mapping: Mapping, shards: Path, repo_id: str) -> dict[str, Any]:
+    """Write one log as the finalized shard ``shards/<index>``; returns its summary.
+
+    Raises IngestError naming the log on any bad input; nothing is left behind then.
+    """
+    final = shards / shard_name(index)
+    tmp = shards / f"{shard_name(index)}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        digests = file_digests(source)
+        with open_log(source) as reader:
+            fmt = reader.format
+            episode = read_episode(reader, mapping)
+            features = write_episode_dataset(
+                tmp, f"{repo_id}_{shard_name(index)}", mapping, episode, iter_frames(reader, mapping, episode)
+            )
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise IngestError(f"{source}: {err.strerror or err} ({err.filename or source})") from err
+    except (ReaderError, EpisodeError, SyncError, MappingError) as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        msg = str(err)
+        raise IngestError(msg if msg.startswith(str(source)) else f"{source}: {msg}") from err
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary = {
+        "episode_index": index,
+        "source": str(source),
+        "format": fmt,
+        "files": digests,
+        "task": episode.task,
+        "frames": episode.num_frames,
+        "start_t_ns": int(episode.grid_t_ns[0]),
+        "action_source": episode.action_source,
+        "features": {k: {"shape": list(v["shape"]), "names": v["names"]} for k, v in features.items()},
+        "sync": episode.report.to_json(),
+    }
+    write_json_atomic(tmp / SHARD_META, summary)
+    os.replace(tmp, final)  # the shard exists only once it is complete
+    return summary
+
+
+def _plan(sources: list[Path], mapping: Mapping) -> dict[str, Any]:
+    return {
+        "prowam_version": __version__,
+        "sources": [str(s) for s in sources],
+        "mapping_path": str(mapping.path),
+        "mapping_sha256": hashlib.sha256(json.dumps(mapping.raw, sort_keys=True, default=str).encode()).hexdigest(),
+    }
+
+
+def _prepare_work_dir(work: Path, plan: dict[str, Any], resume: bool) -> int:
+    """Create or re-use the work directory; returns how many shards are already done."""
+    plan_file = work / "plan.json"
+    if work.exists() and resume and plan_file.exists():
+        old = json.loads(plan_file.read_text())
+        for key in ("sources", "mapping_sha256"):
+            if old.get(key) != plan[key]:
+                what = "inputs" if key == "sources" else "mapping"
+                raise IngestError(
+                    f"{work}: the interrupted run used other {what}; rerun without --resume to start over"
+                )
+        for tmp in (work / "shards").glob("*.tmp"):
+            shutil.rmtree(tmp)
+        shutil.rmtree(work / "aggregate.tmp", ignore_errors=True)
+        return sum(1 for p in (work / "shards").iterdir() if p.is_dir())
+    if work.exists():
+        if not resume:
+            logger.warning("%s: removing the work of an earlier interrupted run (use --resume to continue it)", work)
+        shutil.rmtree(work)
+    (work / "shards").mkdir(parents=True)
+    write_json_atomic(plan_file, plan)
+    return 0
+
+
+def _run_shards(
+    todo: list[tuple[int, Path]], mapping: Mapping, shards: Path, opts: IngestOptions
+) -> Iterator[tuple[int, Path, dict[str, Any] | IngestError]]:
+    if opts.workers == 1 or len(todo) <= 1:
+        for index, src in todo:
+            try:
+                yield index, src, ingest_one(index, src, mapping, shards, opts.repo_id)
+            except IngestError as err:
+                yield index, src, err
+        return
+    ctx = multiprocessing.get_context("spawn")  # torch and encoder threads do not survive fork
+    with cf.ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx) as pool:
+        futures = {pool.submit(ingest_one, i, s, mapping, shards, opts.repo_id): (i, s) for i, s in todo}
+        try:
+            for fut in cf.as_completed(futures):
+                index, src = futures[fut]
+                try:
+                    yield index, src, fut.result()
+                except IngestError as err:
+                    yield index, src, err
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _aggregate(work: Path, indices: list[int], repo_id: str) -> Path:
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    agg = work / "aggregate.tmp"
+    shutil.rmtree(agg, ignore_errors=True)
+    roots = [work / "shards" / shard_name(i) for i in indices]
+    aggregate_datasets(
+        repo_ids=[f"{repo_id}_{shard_name(i)}" for i in indices],
+        aggr_repo_id=repo_id,
+        roots=roots,
+        aggr_root=agg,
+    )
+    return agg
+
+
+def _replace_dir(new: Path, out: Path, work: Path) -> None:
+    """Move ``new`` to ``out``; an old ``out`` is moved aside first and then removed."""
+    if out.exists():
+        old = work / "previous"
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+        os.replace(new, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(new, out)
+
+
+def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> IngestReport:
+    """Ingest every log found under ``sources`` into ``opts.out``."""
+    t_start = time.perf_counter()
+    out = opts.out
+    try:
+        logs = find_logs(sources)
+    except ReaderError as err:
+        raise IngestError(str(err)) from err
+    if not logs:
+        raise IngestError(f"{', '.join(map(str, sources))}: no ROS1 bag, ROS2 bag directory or MCAP file found")
+    if out.exists() and not opts.overwrite:
+        raise IngestError(f"{out}: already exists; pass --overwrite to replace it")
+    if out.resolve() in {p.resolve() for p in logs} or any(out.resolve() in p.resolve().parents for p in logs):
+        raise IngestError(f"{out}: the output is inside an input")
+    report = IngestReport(out=out)
+    with output_lock(out):
+        work = work_dir_for(out)
+        report.resumed = _prepare_work_dir(work, _plan(logs, mapping), opts.resume)
+        shards = work / "shards"
+        done = {int(p.name): p for p in shards.iterdir() if p.is_dir()}
+        todo = [(i, src) for i, src in enumerate(logs) if i not in done]
+        summaries: dict[int, dict[str, Any]] = {i: json.loads((p / SHARD_META).read_text()) for i, p in done.items()}
+        bar = tqdm(total=len(logs), initial=len(done), desc="Ingesting", unit="episode", disable=not opts.progress)
+        try:
+            for index, src, result in _run_shards(todo, mapping, shards, opts):
+                bar.update(1)
+                if isinstance(result, IngestError):
+                    if not opts.skip_bad:
+                        raise IngestError(f"{result} (finished episodes are kept in {work} for --resume)") from result
+                    logger.warning("skipping %s", result)
+                    report.skipped.append({"source": str(src), "error": str(result)})
+                else:
+                    summaries[index] = result
+        finally:
+            bar.close()
+        if not summaries:
+            raise IngestError(f"{out}: every input failed; nothing to write ({report.skipped[0]['error']})")
+        _check_consistent(summaries)
+        order = sorted(summaries)
+        agg = _aggregate(work, order, opts.repo_id)
+        report.episodes = [{**summaries[i], "episode_index": k} for k, i in enumerate(order)]
+        meta = {
+            "version": PROWAM_META_VERSION,
+            "prowam_version": __version__,
+            "repo_id": opts.repo_id,
+            "ingest": {
+                "mapping": mapping.raw,
+                "mapping_file": str(mapping.path),
+                "mapping_text": _mapping_text(mapping),
+                "robot": {
+                    "name": mapping.robot.name,
+                    "urdf": mapping.robot.urdf,
+                    "ee_frame": mapping.robot.ee_frame,
+                    "arms": mapping.robot.arms,
+                },
+                "episodes": report.episodes,
+                "skipped": report.skipped,
+            },
+        }
+        write_json_atomic(agg / PROWAM_META_FILE, meta)
+        _replace_dir(agg, out, work)
+        shutil.rmtree(work)
+    report.seconds = time.perf_counter() - t_start
+    return report
+
+
+def _mapping_text(mapping: Mapping) -> str:
+    try:
+        return mapping.path.read_text(encoding="utf-8")
+    except OSError:
+        return ""
+
+
+def _check_consistent(summaries: dict[int, dict[str, Any]]) -> None:
+    """Every episode must have the same features with the same shapes."""
+    first_index = min(summaries)
+    ref = summaries[first_index]["features"]
+    for _, s in sorted(summaries.items()):
+        if s["features"] != ref:
+            diff = sorted(k for k in set(ref) | set(s["features"]) if ref.get(k) != s["features"].get(k))
+            raise IngestError(
+                f"{s['source']}: features differ from {summaries[first_index]['source']} at {', '.join(diff)} "
+                f"({s['features'].get(diff[0])} vs {ref.get(diff[0])})"
+            )
+
+
+__all__ = ["IngestError", "IngestOptions", "IngestReport", "ingest", "ingest_one"]
