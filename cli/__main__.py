@@ -1,0 +1,3 @@
+from prowam_cli.main import console
+
+console()

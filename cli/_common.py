@@ -1,0 +1,20 @@
+"""Small helpers shared by the subcommands: one-line errors and "not built yet"."""
+
+from __future__ import annotations
+
+import sys
+
+EXIT_OK = 0
+EXIT_FAILED = 1  # a bad input or a failed run
+EXIT_USAGE = 2
+
+
+def fail(message: str) -> int:
+    """Print one line on stderr and return the failure exit code."""
+    print(f"prowam: error: {' '.join(str(message).split())}", file=sys.stderr)
+    return EXIT_FAILED
+
+
+def not_built_run(name: str) -> int:
+    print(f"prowam {name}: not built yet in this version", file=sys.stderr)
+    return EXIT_USAGE

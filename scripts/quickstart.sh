@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The main job end to end on the committed sample data (nothing to invent):
+# ingest the MCAP sample into runs/sample/dataset, then show what was written.
+# Later stages (label-gates, label-prefix, train, eval) join here as they are built.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+prowam=".venv/bin/prowam"
+[ -x "$prowam" ] || { echo "quickstart: run 'bash scripts/setup.sh' first" >&2; exit 1; }
+out="runs/sample/dataset"
+"$prowam" ingest sample_data/mcap --mapping sample_data/mapping.toml --out "$out" --overwrite
+"$prowam" inspect "$out"
