@@ -302,7 +302,7 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
                 bar.update(1)
                 if isinstance(result, IngestError):
                     if not opts.skip_bad:
-                        raise IngestError(f"{result} (finished episodes are kept in {work} for --resume)") from result
+                        raise _failed(result, work) from result
                     logger.warning("skipping %s", result)
                     report.skipped.append({"source": str(src), "error": str(result)})
                 else:
@@ -338,6 +338,15 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
         shutil.rmtree(work)
     report.seconds = time.perf_counter() - t_start
     return report
+
+
+def _failed(err: IngestError, work: Path) -> IngestError:
+    """The error to stop with; finished shards stay in ``work`` for ``--resume``, else it goes."""
+    shards = work / "shards"
+    if any(p.is_dir() and not p.name.endswith(".tmp") for p in shards.iterdir()):
+        return IngestError(f"{err} (finished episodes are kept in {work} for --resume)")
+    shutil.rmtree(work, ignore_errors=True)
+    return err
 
 
 def _mapping_text(mapping: Mapping) -> str:

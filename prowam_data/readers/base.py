@@ -82,7 +82,7 @@ class LogReader(ABC):
                 f"(supported: {', '.join(SUPPORTED_TYPES)})"
             )
         if bad := [t for t in sorted(wanted) if not self._decodable(t)]:
-            raise ReaderError(f"{self.path}: no decoder for the encoding of {', '.join(bad)}")
+            raise ReaderError(f"{self.path}: no decoder for the serialization of {', '.join(bad)}")
         return self._records(self._stream(wanted))
 
     def _records(self, stream: Iterator[RawMessage]) -> Iterator[Record]:

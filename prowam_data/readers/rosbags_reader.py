@@ -68,10 +68,17 @@ class RosbagsReader(LogReader):
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
         self._ros1 = self.path.is_file()
+        self._listing: dict[str, tuple[str, int]] = {}  # metadata.yaml only: topic -> (type, count)
+        self._undecodable = ""  # why no message can be decoded (then only topics() works)
         try:
-            self._bag: Reader1 | Reader2 = (Reader1 if self._ros1 else Reader2)(self.path)
+            self._bag: Reader1 | Reader2 | None = (Reader1 if self._ros1 else Reader2)(self.path)
             self._bag.open()
-        except (Reader1Error, Reader2Error, OSError, UnicodeDecodeError) as err:
+        except Reader2Error as err:
+            if "Serialization format" not in str(err) or not self._read_listing():
+                raise ReaderError(f"{self.path}: bad rosbag2 bag (rosbags: {brief(err)})") from err
+            self._bag = None  # a bag in a serialization rosbags cannot decode: list it, do not read it
+            self._undecodable = brief(err)
+        except (Reader1Error, OSError, UnicodeDecodeError) as err:
             kind = "truncated, unindexed or corrupt ROS1 bag" if self._ros1 else "bad rosbag2 bag"
             raise ReaderError(f"{self.path}: {kind} (rosbags: {brief(err)})") from err
         if self._ros1:
@@ -82,10 +89,28 @@ class RosbagsReader(LogReader):
         self._times: dict[str, tuple[int, int]] | None = None
         self._closed = False
 
+    def _read_listing(self) -> bool:
+        """Topics and counts from metadata.yaml alone; False when it cannot be read."""
+        try:
+            info = YAML(typ="safe").load((self.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+            for entry in info["topics_with_message_count"]:
+                meta = entry["topic_metadata"]
+                self._listing[meta["name"]] = (meta["type"], int(entry["message_count"]))
+        except (OSError, KeyError, TypeError, ValueError):
+            return False
+        return True
+
+    def _decodable(self, topic: str) -> bool:
+        return not self._undecodable
+
     def _catalog(self) -> dict[str, str]:
+        if self._bag is None:
+            return {t: ty for t, (ty, _) in self._listing.items()}
         return {c.topic: c.msgtype for c in self._bag.connections}
 
     def _stats(self) -> dict[str, tuple[int, int | None, int | None]]:
+        if self._bag is None:
+            return {t: (n, None, None) for t, (_, n) in self._listing.items()}
         counts: dict[str, int] = defaultdict(int)
         for conn in self._bag.connections:
             counts[conn.topic] += conn.msgcount
@@ -161,7 +186,7 @@ class RosbagsReader(LogReader):
         )
 
     def metadata(self) -> dict[str, str]:
-        if isinstance(self._bag, Reader1):
+        if not isinstance(self._bag, Reader2):
             return {}
         custom = self._bag.storage.metadata.custom  # type: ignore[attr-defined]
         return {str(k): str(v) for k, v in (custom or {}).items()}
@@ -169,4 +194,5 @@ class RosbagsReader(LogReader):
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self._bag.close()
+            if self._bag is not None:
+                self._bag.close()

@@ -104,7 +104,7 @@ def test_missing_unsupported_and_undecodable_topics(tmp_path: Path) -> None:
             ReaderError, match="unsupported message type sensor_msgs/msg/CameraInfo"
         ):
             reader.messages(["/cam_info"])
-        with pytest.raises(ReaderError, match="no decoder for the encoding of /proto"):
+        with pytest.raises(ReaderError, match="no decoder for the serialization of /proto"):
             reader.messages(["/proto"])
         stream = reader.messages(["/text"])
         assert next(stream) == StringRecord("/text", 10, None, "hi")

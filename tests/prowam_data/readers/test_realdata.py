@@ -13,8 +13,9 @@ from prowam_data.readers import ReaderError, find_logs, open_log
 
 REALDATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "realdata"
 ROS1_BAGS = ("pr1012_camera_info.bag", "pr1040_camera_info.bag")
-# rosbag2's own fixture for a bag whose serialization format is not CDR: refused on purpose.
-REFUSED = {"mcap_wrong_rmw_test": "Serialization format .*wrong_format.* is not supported"}
+# rosbag2's own fixture for a bag whose serialization format is not CDR: listed from its
+# metadata.yaml, but reading messages is refused.
+UNDECODABLE = {"mcap_wrong_rmw_test"}
 
 
 @pytest.fixture(scope="module")
@@ -35,14 +36,15 @@ def test_every_ros2_bag_lists_the_counts_of_its_metadata(realdata: Path) -> None
             t["topic_metadata"]["name"]: (t["topic_metadata"]["type"], t["message_count"])
             for t in meta["topics_with_message_count"]
         }
-        if bag.name in REFUSED:
-            with pytest.raises(ReaderError, match=REFUSED[bag.name]):
-                open_log(bag)
-            continue
         with open_log(bag) as reader:
             assert reader.format == f"ros2-{meta['storage_identifier']}"
             topics = reader.topics()
             assert {t.name: (t.msgtype, t.count) for t in topics} == want, bag.name
+            if bag.name in UNDECODABLE:
+                assert not any(t.supported for t in topics)
+                with pytest.raises(ReaderError, match="unsupported message type test_msgs"):
+                    reader.messages([topics[0].name])
+                continue
             assert all((t.first_t_ns is None) == (t.count == 0) for t in topics)
             supported = [t.name for t in topics if t.supported]
             assert sum(1 for _ in reader.messages(supported)) == sum(
