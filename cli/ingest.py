@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 from prowam_cli._common import EXIT_OK, EXIT_USAGE, fail
-
 from prowam_data.export import IngestError, IngestOptions, ingest
 from prowam_data.mapping import MappingError, load_mapping
 from prowam_data.mapping.scaffold import scaffold_mapping

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any
 
 from prowam_cli._common import EXIT_OK, fail
-
 from prowam_data.inspect import InspectError, summarize
 from prowam_data.meta import MetaError
 from prowam_data.readers import ReaderError

@@ -234,9 +234,7 @@ def ticks(duration_s: float, scale: float = 1.0, minimum_s: float = 0.2) -> int:
     return int(tenths) * (GRIPPER_PERIOD_NS // TICK_NS)
 
 
-def plan_episode(
-    model: pin.Model, data: pin.Data, index: int, seed: int, duration_scale: float = 1.0
-) -> Episode:
+def plan_episode(model: pin.Model, data: pin.Data, index: int, seed: int, duration_scale: float = 1.0) -> Episode:
     """Draw the scene and build the TCP waypoint schedule of one episode."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index, 0]))
     # Scene: colour pair (all ordered pairs, shuffled once per seed), positions, yaws
@@ -360,17 +358,14 @@ def simulate(model: pin.Model, data: pin.Data, ep: Episode) -> None:
         rot_err = float(np.linalg.norm(pin.log3(data.oMf[fid].rotation.T @ oMdes.rotation)))
         if err >= 1e-3 or rot_err >= 1e-2:
             raise RuntimeError(
-                f"{ep.name}: IK failed at tick {k}: position error {err:.2e} m, "
-                f"rotation error {rot_err:.2e} rad"
+                f"{ep.name}: IK failed at tick {k}: position error {err:.2e} m, rotation error {rot_err:.2e} rad"
             )
         max_err = max(max_err, err)
         ep.tcp_des.append(oMdes)
     lift_tick = next(w.tick for w in ep.waypoints if w.name == "closed")
     if ep.attach_tick < 0 or ep.attach_tick >= lift_tick:
         raise RuntimeError(f"{ep.name}: gripper did not close on the cube before the lift")
-    if np.any(q[:, :7] < model.lowerPositionLimit[:7]) or np.any(
-        q[:, :7] > model.upperPositionLimit[:7]
-    ):
+    if np.any(q[:, :7] < model.lowerPositionLimit[:7]) or np.any(q[:, :7] > model.upperPositionLimit[:7]):
         raise RuntimeError(f"{ep.name}: joint limits violated")
     ep.q = q
     ep.fk_max_err = max_err
@@ -384,9 +379,7 @@ def simulate(model: pin.Model, data: pin.Data, ep: Episode) -> None:
 
 
 def cube_pose_initial(ep: Episode) -> pin.SE3:
-    return pin.SE3(
-        pin.rpy.rpyToMatrix(0.0, 0.0, ep.cube_yaw), np.array([*ep.cube_xy, CUBE_SIZE / 2])
-    )
+    return pin.SE3(pin.rpy.rpyToMatrix(0.0, 0.0, ep.cube_yaw), np.array([*ep.cube_xy, CUBE_SIZE / 2]))
 
 
 def state_at(model: pin.Model, data: pin.Data, ep: Episode, t_rel_ns: int) -> tuple:
@@ -489,9 +482,7 @@ class Canvas:
         # Wall: smooth vertical gradient
         a = np.linspace(0.0, 1.0, h)[:, None, None]
         top, bottom = np.array(WALL_TOP_RGB, float), np.array(WALL_BOTTOM_RGB, float)
-        self.img = np.ascontiguousarray(
-            np.broadcast_to((1 - a) * top + a * bottom, (h, w, 3)).round().astype(np.uint8)
-        )
+        self.img = np.ascontiguousarray(np.broadcast_to((1 - a) * top + a * bottom, (h, w, 3)).round().astype(np.uint8))
         self.items: list[tuple[float, int, str, Any]] = []
 
     def _px(self, pts: np.ndarray) -> np.ndarray:
@@ -547,9 +538,7 @@ def box_corners(oM: pin.SE3, size: float) -> np.ndarray:
     return local @ oM.rotation.T + oM.translation
 
 
-def render(
-    model: pin.Model, data: pin.Data, cam: Camera, ep: Episode, q: np.ndarray, oMcube: pin.SE3
-) -> np.ndarray:
+def render(model: pin.Model, data: pin.Data, cam: Camera, ep: Episode, q: np.ndarray, oMcube: pin.SE3) -> np.ndarray:
     """Render one RGB frame (uint8, HxWx3)."""
     cv = Canvas(cam)
     # Table top and its front/side faces
@@ -628,9 +617,7 @@ def render(
 
 
 def encode_jpeg(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-    )
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes()
@@ -776,9 +763,7 @@ def episode_ground_truth(ep: Episode, recs: list[LogMessage], events: dict[str, 
             },
         ],
         "grasp_contact_t_s": _r(ep.attach_tick * DT),
-        "stages": [
-            {"stage": s, "start_s": _r(a * DT), "end_s": _r(b * DT)} for s, a, b in ep.stages
-        ],
+        "stages": [{"stage": s, "start_s": _r(a * DT), "end_s": _r(b * DT)} for s, a, b in ep.stages],
         "tcp_waypoints": [
             {
                 "name": w.name,
@@ -826,17 +811,13 @@ def generate(
         write_episode(out, ep, recs)
         gt_episodes.append(episode_ground_truth(ep, recs, events))
         if verbose:
-            print(
-                f"{ep.name}: {ep.duration_ns * 1e-9:.1f} s, {ep.instruction!r}, "
-                f"FK max error {ep.fk_max_err:.2e} m"
-            )
+            print(f"{ep.name}: {ep.duration_ns * 1e-9:.1f} s, {ep.instruction!r}, FK max error {ep.fk_max_err:.2e} m")
     gt = {
         "generator": "sample_data/generate.py",
         "seed": seed,
         "duration_scale": duration_scale,
         "epoch_base_ns": EPOCH_BASE_NS,
-        "time_convention": "t_ns are receive (log) times in integer ns since the epoch; "
-        "*_s are relative to start_t_ns",
+        "time_convention": "t_ns are receive (log) times in integer ns since the epoch; *_s are relative to start_t_ns",
         "robot": {
             "name": ROBOT_NAME,
             "package": "example-robot-data",
@@ -848,9 +829,7 @@ def generate(
             "table_height_m": 0.0,
         },
         "camera": cam.to_json(),
-        "topics": {
-            topic: {"type": msgtype, "rate_hz": TOPIC_RATES_HZ[topic]} for topic, msgtype in TOPICS
-        },
+        "topics": {topic: {"type": msgtype, "rate_hz": TOPIC_RATES_HZ[topic]} for topic, msgtype in TOPICS},
         "palette": {k: list(v) for k, v in PALETTE.items()},
         "episodes": gt_episodes,
     }

@@ -63,8 +63,9 @@ def test_scaffold_then_ingest(logs: list[Path], tmp_path: Path, capsys: pytest.C
         assert not out.exists()
 
 
-def test_sample_mapping_names_missing_topics(logs: list[Path], tmp_path: Path,
-                                             capsys: pytest.CaptureFixture[str]) -> None:
+def test_sample_mapping_names_missing_topics(
+    logs: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     for log in logs:
         out = tmp_path / f"ds_{log.name}"
         assert main(["ingest", str(log), "--mapping", str(SAMPLE_MAPPING), "--out", str(out)]) == 1

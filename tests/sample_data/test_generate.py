@@ -184,9 +184,7 @@ def test_gripper_commands_and_stages(runs: tuple[Path, Path], gt: dict[str, Any]
             assert s0["end_s"] == pytest.approx(s1["start_s"])
             assert s0["start_s"] < s0["end_s"]
         assert ep["gripper_close_t_ns"] < ep["gripper_open_t_ns"]
-        assert ep["gripper_close_t_s"] == pytest.approx(
-            (ep["gripper_close_t_ns"] - ep["start_t_ns"]) * 1e-9
-        )
+        assert ep["gripper_close_t_s"] == pytest.approx((ep["gripper_close_t_ns"] - ep["start_t_ns"]) * 1e-9)
         # The recorded close/open times are the receive times of the first such commands
         with AnyReader([_episode_paths(runs[0], ep["name"])[0]]) as reader:
             conns = [c for c in reader.connections if c.topic == "/gripper/command"]
@@ -237,9 +235,7 @@ def _assert_close(a: Any, b: Any, path: str = "") -> None:
 @pytest.mark.skipif(not COMMITTED_GT.is_file(), reason="no committed sample_data/ground_truth.json")
 def test_committed_ground_truth_matches(tmp_path: Path) -> None:
     committed = json.loads(COMMITTED_GT.read_text())
-    fresh = gen.generate(
-        tmp_path, episodes=1, seed=committed["seed"], duration_scale=committed["duration_scale"]
-    )
+    fresh = gen.generate(tmp_path, episodes=1, seed=committed["seed"], duration_scale=committed["duration_scale"])
     fresh = json.loads(json.dumps(fresh))  # same JSON types as the committed file
     for key in ("camera", "robot", "topics", "palette", "seed", "epoch_base_ns"):
         _assert_close(committed[key], fresh[key], key)

@@ -78,7 +78,11 @@ def episode_messages(
     for k in range(int(seconds * 10) + 1):
         t = T0 + k * 100_000_000
         data = b"\xff\xd8\xff\xe0 not really a jpeg" if corrupt_jpeg_at == k else jpeg(k)
-        msgs.append(LogMessage(t + 20_000_000, "/cam/compressed", {"header": header(t, "cam"), "format": "jpeg", "data": data}, k))
+        msgs.append(
+            LogMessage(
+                t + 20_000_000, "/cam/compressed", {"header": header(t, "cam"), "format": "jpeg", "data": data}, k
+            )
+        )
     msgs.append(LogMessage(T0, "/instruction", {"data": task}, 0))
     msgs = [m for m in msgs if m.topic != drop_topic]
     return sorted(msgs, key=lambda m: m.t_ns)
@@ -95,7 +99,9 @@ def write_episode(tmp_path: Path) -> WriteEpisode:
         suffix = {"ros1": ".bag", "mcap": ".mcap"}.get(fmt, "")
         msgs = episode_messages(**knobs)  # type: ignore[arg-type]
         topics = {m.topic for m in msgs}
-        return write_log(tmp_path / "logs" / f"{name}{suffix}", fmt, {t: ty for t, ty in TYPES.items() if t in topics}, msgs)
+        return write_log(
+            tmp_path / "logs" / f"{name}{suffix}", fmt, {t: ty for t, ty in TYPES.items() if t in topics}, msgs
+        )
 
     return write
 

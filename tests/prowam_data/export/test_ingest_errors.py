@@ -34,8 +34,9 @@ def truncate(path: Path, keep: float = 0.5) -> Path:
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2-sqlite3", "mcap"])
-def test_good_log_ingests(write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, fmt: str,
-                          capsys: pytest.CaptureFixture[str]) -> None:
+def test_good_log_ingests(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, fmt: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     log = write_episode("good", fmt)
     rc, out, err = run_cli(ingest_args(log, mapping_file, tmp_path / "ds"), capsys)
     assert rc == 0, err
@@ -57,8 +58,9 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_bad_log_fails_cleanly(write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, case: str,
-                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_log_fails_cleanly(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, case: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     knobs, fmt, match = CASES[case]
     log = write_episode("bad", fmt, **knobs)
     if case == "truncated":
@@ -74,8 +76,9 @@ def test_bad_log_fails_cleanly(write_episode: WriteEpisode, mapping_file: Path, 
 
 
 @pytest.mark.parametrize(("content", "match"), [(b"", "empty file"), (b"just some notes\n" * 10, "not a ROS1 bag")])
-def test_empty_and_non_bag_files(tmp_path: Path, mapping_file: Path, content: bytes, match: str,
-                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_empty_and_non_bag_files(
+    tmp_path: Path, mapping_file: Path, content: bytes, match: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     f = tmp_path / "x.bag"
     f.write_bytes(content)
     rc, _, err = run_cli(ingest_args(f, mapping_file, tmp_path / "ds"), capsys)
@@ -84,8 +87,9 @@ def test_empty_and_non_bag_files(tmp_path: Path, mapping_file: Path, content: by
     assert not (tmp_path / "ds").exists()
 
 
-def test_skip_bad_lands_good_logs(write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path,
-                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_skip_bad_lands_good_logs(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     good = [write_episode("a_good"), write_episode("c_good", "mcap")]
     bad_nan = write_episode("b_nan", nan_at=3)
     bad_trunc = truncate(write_episode("d_trunc"))
@@ -99,16 +103,18 @@ def test_skip_bad_lands_good_logs(write_episode: WriteEpisode, mapping_file: Pat
     assert sorted(s["source"] for s in meta["ingest"]["skipped"]) == [str(bad_nan), str(bad_trunc)]
 
 
-def test_all_bad_with_skip_bad_fails(write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path,
-                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_all_bad_with_skip_bad_fails(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     write_episode("nan", nan_at=3)
     rc, _, err = run_cli(ingest_args(tmp_path / "logs", mapping_file, tmp_path / "ds", "--skip-bad"), capsys)
     assert rc == 1 and "every input failed" in err
     assert not (tmp_path / "ds").exists()
 
 
-def test_existing_output_needs_overwrite(write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_existing_output_needs_overwrite(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     log = write_episode("good")
     out = tmp_path / "ds"
     assert run_cli(ingest_args(log, mapping_file, out), capsys)[0] == 0
@@ -123,8 +129,9 @@ def test_existing_output_needs_overwrite(write_episode: WriteEpisode, mapping_fi
     assert run_cli(ingest_args(log, mapping_file, out, "--overwrite"), capsys)[0] == 0
 
 
-def test_second_writer_is_refused(write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path,
-                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_second_writer_is_refused(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     log = write_episode("good")
     out = tmp_path / "ds"
     with output_lock(out):

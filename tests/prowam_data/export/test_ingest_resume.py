@@ -44,8 +44,10 @@ def cli(*args: str) -> list[str]:
 
 @pytest.fixture
 def logs(write_episode: WriteEpisode) -> Path:
-    paths = [write_episode(f"ep{i}", "ros1" if i % 2 else "mcap", task=f"task {i % 3}", seconds=1.0 + 0.2 * i)
-             for i in range(6)]
+    paths = [
+        write_episode(f"ep{i}", "ros1" if i % 2 else "mcap", task=f"task {i % 3}", seconds=1.0 + 0.2 * i)
+        for i in range(6)
+    ]
     return paths[0].parent
 
 
@@ -57,8 +59,9 @@ def reference(logs: Path, mapping_file: Path, tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize("kill_after_shards", [1, 4])
-def test_sigkill_then_resume(logs: Path, mapping_file: Path, tmp_path: Path, reference: Path,
-                             kill_after_shards: int) -> None:
+def test_sigkill_then_resume(
+    logs: Path, mapping_file: Path, tmp_path: Path, reference: Path, kill_after_shards: int
+) -> None:
     out = tmp_path / "killed"
     args = ["ingest", str(logs), "--mapping", str(mapping_file), "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cli(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -66,7 +69,9 @@ def test_sigkill_then_resume(logs: Path, mapping_file: Path, tmp_path: Path, ref
     deadline = time.monotonic() + 120
     try:
         while time.monotonic() < deadline and proc.poll() is None:
-            done = [p for p in shards.iterdir() if p.is_dir() and not p.name.endswith(".tmp")] if shards.exists() else []
+            done = (
+                [p for p in shards.iterdir() if p.is_dir() and not p.name.endswith(".tmp")] if shards.exists() else []
+            )
             if len(done) >= kill_after_shards:
                 break
             time.sleep(0.02)
@@ -91,8 +96,9 @@ def test_workers_give_same_dataset(logs: Path, mapping_file: Path, tmp_path: Pat
     assert_same_dataset(out, reference)
 
 
-def test_resume_refuses_other_inputs(logs: Path, mapping_file: Path, tmp_path: Path, write_episode: WriteEpisode,
-                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_resume_refuses_other_inputs(
+    logs: Path, mapping_file: Path, tmp_path: Path, write_episode: WriteEpisode, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "ds"
     work = work_dir_for(out)
     (work / "shards").mkdir(parents=True)

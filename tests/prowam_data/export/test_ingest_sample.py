@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from prowam_cli.main import main
 
+from prowam_cli.main import main
 from prowam_data.constants import PROWAM_META_FILE
 
 REPO = Path(__file__).resolve().parents[3]

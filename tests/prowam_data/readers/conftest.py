@@ -118,9 +118,7 @@ def _build(ts: Typestore, kind: str, i: int, stamp: int) -> tuple[Any, Record]:
         )
         return msg, ImageRecord("/cam/raw", 0, stamp, "rgb8", 3, 2, 10, data)
     if kind == "task":
-        return _msg(ts, "std_msgs/msg/String", data=f"pick {i}"), StringRecord(
-            "/task", 0, None, f"pick {i}"
-        )
+        return _msg(ts, "std_msgs/msg/String", data=f"pick {i}"), StringRecord("/task", 0, None, f"pick {i}")
     if kind == "action":
         vals = np.array([1.5 * i, np.nan, -3.0], f)
         msg = _msg(ts, "std_msgs/msg/Float64MultiArray", layout=_layout(ts), data=vals)
@@ -130,13 +128,9 @@ def _build(ts: Typestore, kind: str, i: int, stamp: int) -> tuple[Any, Record]:
         msg = _msg(ts, "std_msgs/msg/Float32MultiArray", layout=_layout(ts), data=vals)
         return msg, ArrayRecord("/grip", 0, None, vals.astype(f))
     if kind == "speed":
-        return _msg(ts, "std_msgs/msg/Float64", data=2.0 * i), ArrayRecord(
-            "/speed", 0, None, np.array([2.0 * i])
-        )
+        return _msg(ts, "std_msgs/msg/Float64", data=2.0 * i), ArrayRecord("/speed", 0, None, np.array([2.0 * i]))
     if kind == "force":
-        return _msg(ts, "std_msgs/msg/Float32", data=0.5 * i), ArrayRecord(
-            "/force", 0, None, np.array([0.5 * i])
-        )
+        return _msg(ts, "std_msgs/msg/Float32", data=0.5 * i), ArrayRecord("/force", 0, None, np.array([0.5 * i]))
     v = [1.0, 2.0, 3.0 + i, 0.0, 0.0, 0.0, 1.0]
     if kind == "pose":
         msg = _msg(
@@ -162,9 +156,7 @@ def make_samples(n: int = 3) -> list[Sample]:
             ros1, expected = _build(TS1, kind, i, t_ns - 500)
             ros2, _ = _build(TS2, kind, i, t_ns - 500)
             expected = expected._replace(t_ns=t_ns)
-            samples.append(
-                Sample(expected.topic, type(ros2).__msgtype__, t_ns, ros1, ros2, expected)
-            )
+            samples.append(Sample(expected.topic, type(ros2).__msgtype__, t_ns, ros1, ros2, expected))
     return samples
 
 
@@ -178,9 +170,7 @@ def write_ros1(path: Path, samples: Sequence[Sample]) -> Path:
     return path
 
 
-def write_ros2(
-    path: Path, samples: Sequence[Sample], storage: str = "sqlite3", custom: dict | None = None
-) -> Path:
+def write_ros2(path: Path, samples: Sequence[Sample], storage: str = "sqlite3", custom: dict | None = None) -> Path:
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Bag2Writer(path, version=8, storage_plugin=plugin) as writer:
         for key, value in (custom or {}).items():
@@ -206,9 +196,7 @@ def write_split_ros2(path: Path, parts: Sequence[Sequence[Sample]]) -> Path:
     counts: dict[str, int] = {}
     for info in infos:
         for t in info["rosbag2_bagfile_information"]["topics_with_message_count"]:
-            counts[t["topic_metadata"]["name"]] = (
-                counts.get(t["topic_metadata"]["name"], 0) + t["message_count"]
-            )
+            counts[t["topic_metadata"]["name"]] = counts.get(t["topic_metadata"]["name"], 0) + t["message_count"]
     topics = {}
     for info in infos:
         for t in info["rosbag2_bagfile_information"]["topics_with_message_count"]:

@@ -90,9 +90,7 @@ def test_raw_image_bytes_from_numpy_and_bad_encoding() -> None:
 def test_nan_is_kept_and_scalars_become_arrays() -> None:
     rec = to_record("std_msgs/msg/Float64MultiArray", {"data": [1.0, float("nan")]}, "/a", 1)
     assert np.isnan(rec.values[1]) and rec.values.dtype == np.float64
-    np.testing.assert_array_equal(
-        to_record("std_msgs/Float32", {"data": 2.5}, "/f", 1).values, [2.5]
-    )
+    np.testing.assert_array_equal(to_record("std_msgs/Float32", {"data": 2.5}, "/f", 1).values, [2.5])
 
 
 def test_unsupported_type_and_malformed_message() -> None:

@@ -51,9 +51,7 @@ def test_rejects_plain_directory_and_missing_path(tmp_path: Path) -> None:
         detect_format(tmp_path / "nope.bag")
 
 
-def test_find_logs_searches_recursively_and_keeps_bag_dirs_whole(
-    tmp_path: Path, samples, writers
-) -> None:
+def test_find_logs_searches_recursively_and_keeps_bag_dirs_whole(tmp_path: Path, samples, writers) -> None:
     root = tmp_path / "data"
     (root / "b" / "deeper").mkdir(parents=True)
     mcap = writers["mcap_ros2"](root / "b" / "deeper" / "z.mcap", samples)

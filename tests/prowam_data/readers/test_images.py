@@ -18,9 +18,7 @@ from prowam_data.readers import (
 def _compressed(img_rgb: np.ndarray, ext: str) -> ImageRecord:
     ok, buf = cv2.imencode(ext, cv2.cvtColor(img_rgb, cv2.COLOR_RGB2BGR))
     assert ok
-    return ImageRecord(
-        "/cam", 42, None, ext.strip(".").replace("jpg", "jpeg"), 0, 0, 0, buf.tobytes()
-    )
+    return ImageRecord("/cam", 42, None, ext.strip(".").replace("jpg", "jpeg"), 0, 0, 0, buf.tobytes())
 
 
 def test_png_roundtrip_is_exact_rgb() -> None:
@@ -74,9 +72,7 @@ def test_corrupt_jpeg_names_topic_and_time() -> None:
 
 def test_raw_image_with_wrong_length() -> None:
     rec = ImageRecord("/raw", 7, None, "rgb8", 2, 2, 6, bytes(11))
-    with pytest.raises(
-        ImageDecodeError, match=r"/raw at t_ns=7: data is 11 bytes, expected .*= 12"
-    ):
+    with pytest.raises(ImageDecodeError, match=r"/raw at t_ns=7: data is 11 bytes, expected .*= 12"):
         decode_image(rec)
     with pytest.raises(ImageDecodeError, match="bad rgb8 geometry"):
         decode_image(rec._replace(step=5, data=bytes(10)))

@@ -37,9 +37,7 @@ def test_topics_from_summary(mcap: Path, samples) -> None:
 
 
 def test_metadata_records_are_flattened(tmp_path: Path, samples, writers) -> None:
-    path = writers["mcap_ros2"](
-        tmp_path / "m.mcap", samples[:2], metadata={"robot": {"name": "arm", "dof": "7"}}
-    )
+    path = writers["mcap_ros2"](tmp_path / "m.mcap", samples[:2], metadata={"robot": {"name": "arm", "dof": "7"}})
     with open_log(path) as reader:
         assert reader.metadata() == {"robot.name": "arm", "robot.dof": "7"}
 
@@ -68,9 +66,7 @@ def test_truncated_mcap_is_an_error_not_partial_data(tmp_path: Path, samples, wr
     data = path.read_bytes()
     for cut in (12, 200, len(data) // 2, len(data) - 5):
         path.write_bytes(data[:cut])
-        with pytest.raises(
-            ReaderError, match=r"ep7\.mcap: truncated or corrupt MCAP file \(mcap: "
-        ) as info:
+        with pytest.raises(ReaderError, match=r"ep7\.mcap: truncated or corrupt MCAP file \(mcap: ") as info:
             with open_log(path) as reader:
                 reader.topics()
         assert "\n" not in str(info.value)
@@ -100,9 +96,7 @@ def test_missing_unsupported_and_undecodable_topics(tmp_path: Path) -> None:
         ]
         with pytest.raises(ReaderError, match=r"not in log: /nope \(log has: /cam_info, /proto"):
             reader.messages(["/nope"])
-        with pytest.raises(
-            ReaderError, match="unsupported message type sensor_msgs/msg/CameraInfo"
-        ):
+        with pytest.raises(ReaderError, match="unsupported message type sensor_msgs/msg/CameraInfo"):
             reader.messages(["/cam_info"])
         with pytest.raises(ReaderError, match="no decoder for the serialization of /proto"):
             reader.messages(["/proto"])

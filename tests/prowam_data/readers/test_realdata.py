@@ -47,9 +47,7 @@ def test_every_ros2_bag_lists_the_counts_of_its_metadata(realdata: Path) -> None
                 continue
             assert all((t.first_t_ns is None) == (t.count == 0) for t in topics)
             supported = [t.name for t in topics if t.supported]
-            assert sum(1 for _ in reader.messages(supported)) == sum(
-                t.count for t in topics if t.supported
-            )
+            assert sum(1 for _ in reader.messages(supported)) == sum(t.count for t in topics if t.supported)
 
 
 def test_string_topics_of_real_ros2_bags(realdata: Path) -> None:

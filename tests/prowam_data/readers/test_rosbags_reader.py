@@ -45,10 +45,7 @@ def test_topics_counts_and_times(bag, samples) -> None:
         assert info.msgtype == mine[0].msgtype and info.rate_hz > 0
     if path.is_dir():  # counts are the bag's own metadata counts
         meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-        want = {
-            t["topic_metadata"]["name"]: t["message_count"]
-            for t in meta["topics_with_message_count"]
-        }
+        want = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
         assert {t.name: t.count for t in topics} == want
 
 
@@ -56,9 +53,7 @@ def test_split_bag_has_several_files(tmp_path: Path, samples, writers) -> None:
     path = writers["split"](tmp_path / "ep", [samples[:10], samples[10:20], samples[20:]])
     assert len(list(path.glob("*.db3"))) == 3
     with open_log(path) as reader:
-        assert [r.t_ns for r in reader.messages(["/joints"])] == [
-            s.t_ns for s in samples if s.topic == "/joints"
-        ]
+        assert [r.t_ns for r in reader.messages(["/joints"])] == [s.t_ns for s in samples if s.topic == "/joints"]
 
 
 def test_yields_only_requested_topics(bag, samples, check) -> None:
@@ -68,9 +63,7 @@ def test_yields_only_requested_topics(bag, samples, check) -> None:
     check(got, [s.expected for s in samples if s.topic in ("/task", "/pose")])
 
 
-def test_out_of_order_writes_come_back_sorted_and_ties_stable(
-    tmp_path: Path, writers, samples
-) -> None:
+def test_out_of_order_writes_come_back_sorted_and_ties_stable(tmp_path: Path, writers, samples) -> None:
     t0 = samples[0].t_ns
     task = [s for s in samples if s.topic == "/task"]
     shuffled = [
@@ -107,9 +100,7 @@ def test_custom_data_metadata_and_message_compression(tmp_path: Path, samples) -
             writer.write(
                 conn,
                 s.t_ns,
-                TS2.serialize_cdr(
-                    TS2.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"
-                ),
+                TS2.serialize_cdr(TS2.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"),
             )
     with open_log(path) as reader:
         assert reader.metadata() == {"operator": "ada"}
@@ -118,9 +109,7 @@ def test_custom_data_metadata_and_message_compression(tmp_path: Path, samples) -
 
 def test_missing_and_unsupported_topics(tmp_path: Path, samples) -> None:
     path = tmp_path / "bag"
-    info = TS2.types["sensor_msgs/msg/RegionOfInterest"](
-        x_offset=1, y_offset=2, height=3, width=4, do_rectify=False
-    )
+    info = TS2.types["sensor_msgs/msg/RegionOfInterest"](x_offset=1, y_offset=2, height=3, width=4, do_rectify=False)
     with Bag2Writer(path, version=8) as writer:
         conn = writer.add_connection("/roi", "sensor_msgs/msg/RegionOfInterest", typestore=TS2)
         writer.write(conn, 5, TS2.serialize_cdr(info, "sensor_msgs/msg/RegionOfInterest"))
@@ -128,9 +117,7 @@ def test_missing_and_unsupported_topics(tmp_path: Path, samples) -> None:
         assert [(t.name, t.count, t.supported) for t in reader.topics()] == [("/roi", 1, False)]
         with pytest.raises(ReaderError, match=r"topic\(s\) not in log: /joints \(log has: /roi\)"):
             reader.messages(["/joints", "/roi"])
-        with pytest.raises(
-            ReaderError, match="unsupported message type sensor_msgs/msg/RegionOfInterest on /roi"
-        ):
+        with pytest.raises(ReaderError, match="unsupported message type sensor_msgs/msg/RegionOfInterest on /roi"):
             reader.messages(["/roi"])
 
 
@@ -179,9 +166,7 @@ def test_truncated_ros1_bag(tmp_path: Path, samples, writers) -> None:
             open_log(path)
 
 
-@pytest.mark.parametrize(
-    "yaml_text", ["rosbag2_bagfile_information: [1, 2", "just a string", "", "a: 1"]
-)
+@pytest.mark.parametrize("yaml_text", ["rosbag2_bagfile_information: [1, 2", "just a string", "", "a: 1"])
 def test_bad_metadata_yaml(tmp_path: Path, samples, writers, yaml_text: str) -> None:
     path = writers["ros2"](tmp_path / "ep", samples)
     (path / "metadata.yaml").write_text(yaml_text)
