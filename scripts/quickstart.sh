@@ -7,5 +7,5 @@ cd "$(dirname "$0")/.."
 prowam=".venv/bin/prowam"
 [ -x "$prowam" ] || { echo "quickstart: run 'bash scripts/setup.sh' first" >&2; exit 1; }
 out="runs/sample/dataset"
-"$prowam" ingest sample_data/mcap --mapping sample_data/mapping.toml --out "$out" --overwrite
+"$prowam" ingest sample_data/mcap --mapping sample_data/mapping.toml --out "$out" --repo-id local/prowam_sample --overwrite
 "$prowam" inspect "$out"
