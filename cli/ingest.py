@@ -15,6 +15,7 @@ from pathlib import Path
 
 from prowam_cli._common import EXIT_OK, EXIT_USAGE, fail
 from prowam_data.export import IngestError, IngestOptions, ingest
+from prowam_data.fsutil import LockedError
 from prowam_data.mapping import MappingError, load_mapping
 from prowam_data.mapping.scaffold import scaffold_mapping
 from prowam_data.readers import ReaderError, open_log
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress and sys.stderr.isatty(),
         )
         report = ingest(args.sources, mapping, opts)
-    except (IngestError, MappingError) as err:
+    except (IngestError, MappingError, LockedError) as err:
         return fail(str(err))
     _print_report(report)
     return EXIT_OK

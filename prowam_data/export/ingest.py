@@ -19,8 +19,6 @@ no ``OUT`` or the previous one.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import contextlib
-import fcntl
 import hashlib
 import json
 import logging
@@ -39,6 +37,7 @@ from prowam_data import __version__
 from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE, PROWAM_META_VERSION
 from prowam_data.export.episode import EpisodeError, iter_frames, read_episode
 from prowam_data.export.lerobot_export import write_episode_dataset
+from prowam_data.fsutil import exclusive_lock, replace_dir
 from prowam_data.mapping import Mapping, MappingError
 from prowam_data.mapping.config import NAME_RE
 from prowam_data.meta import write_json_atomic
@@ -92,10 +91,6 @@ def work_dir_for(out: Path) -> Path:
     return out.parent / f".{out.name}.prowam-ingest"
 
 
-def lock_path_for(out: Path) -> Path:
-    return out.parent / f".{out.name}.lock"
-
-
 def file_digests(log: Path) -> list[dict[str, Any]]:
     """sha256 and size of a log file, or of every file of a bag directory."""
     files = sorted(p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
@@ -115,30 +110,6 @@ def file_digests(log: Path) -> list[dict[str, Any]]:
             }
         )
     return out
-
-
-@contextlib.contextmanager
-def output_lock(out: Path) -> Iterator[None]:
-    """Refuse a second prowam process writing ``out`` (released by the kernel on kill)."""
-    path = lock_path_for(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fh = path.open("a+")
-    try:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as err:
-            fh.seek(0)
-            holder = fh.read().strip() or "?"
-            raise IngestError(f"{out}: another prowam process (pid {holder}) is writing this output") from err
-        fh.seek(0)
-        fh.truncate()
-        fh.write(str(os.getpid()))
-        fh.flush()
-        yield
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
-    finally:
-        fh.close()
 
 
 def shard_name(index: int) -> str:
@@ -262,18 +233,6 @@ def _aggregate(work: Path, indices: list[int], repo_id: str) -> Path:
     return agg
 
 
-def _replace_dir(new: Path, out: Path, work: Path) -> None:
-    """Move ``new`` to ``out``; an old ``out`` is moved aside first and then removed."""
-    if out.exists():
-        old = work / "previous"
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
-        os.replace(new, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(new, out)
-
-
 def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> IngestReport:
     """Ingest every log found under ``sources`` into ``opts.out``."""
     t_start = time.perf_counter()
@@ -289,7 +248,7 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
     if out.resolve() in {p.resolve() for p in logs} or any(out.resolve() in p.resolve().parents for p in logs):
         raise IngestError(f"{out}: the output is inside an input")
     report = IngestReport(out=out)
-    with output_lock(out):
+    with exclusive_lock(out):
         work = work_dir_for(out)
         report.resumed = _prepare_work_dir(work, _plan(logs, mapping), opts.resume)
         shards = work / "shards"
@@ -334,7 +293,7 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
             },
         }
         write_json_atomic(agg / PROWAM_META_FILE, meta)
-        _replace_dir(agg, out, work)
+        replace_dir(agg, out, work / "previous")
         shutil.rmtree(work)
     report.seconds = time.perf_counter() - t_start
     return report

@@ -11,7 +11,7 @@ import pytest
 
 from prowam_cli.main import main
 from prowam_data.constants import PROWAM_META_FILE
-from prowam_data.export.ingest import output_lock
+from prowam_data.fsutil import exclusive_lock
 
 WriteEpisode = Callable[..., Path]  # the write_episode fixture of conftest.py
 
@@ -134,7 +134,7 @@ def test_second_writer_is_refused(
 ) -> None:
     log = write_episode("good")
     out = tmp_path / "ds"
-    with output_lock(out):
+    with exclusive_lock(out):
         rc, _, err = run_cli(ingest_args(log, mapping_file, out), capsys)
     assert rc == 1 and "another prowam process" in err
     assert not out.exists()
