@@ -17,9 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import site
-import sys
-import sysconfig
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +26,7 @@ import cv2
 import numpy as np
 import pinocchio as pin
 
+from prowam_data.kinematics import ROBOTS, load_robot
 from prowam_data.logwriter import LogMessage, f64_array, header, write_log
 
 # ---------------------------------------------------------------------------------------------
@@ -36,7 +34,7 @@ from prowam_data.logwriter import LogMessage, f64_array, header, write_log
 # ---------------------------------------------------------------------------------------------
 
 ROBOT_NAME = "panda"
-URDF_RELPATH = "panda_description/urdf/panda.urdf"  # inside example-robot-data/robots
+URDF_RELPATH = ROBOTS[ROBOT_NAME].urdf  # inside example-robot-data/robots
 EE_FRAME = "panda_hand_tcp"
 ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 FINGER_JOINTS = ["panda_finger_joint1", "panda_finger_joint2"]
@@ -112,25 +110,9 @@ CAMERA_FRAME_ID = "camera_color_optical_frame"
 # ---------------------------------------------------------------------------------------------
 
 
-def find_robots_share() -> Path:
-    """Return the ``share`` folder of the cmeel prefix that holds example-robot-data."""
-    candidates: list[Path] = []
-    for key in ("purelib", "platlib"):
-        candidates.append(Path(sysconfig.get_paths()[key]))
-    candidates.extend(Path(p) for p in site.getsitepackages())
-    candidates.extend(Path(p) for p in sys.path if p)
-    for base in candidates:
-        share = base / "cmeel.prefix" / "share"
-        if (share / "example-robot-data" / "robots" / URDF_RELPATH).is_file():
-            return share
-    raise FileNotFoundError("example-robot-data (cmeel.prefix/share) not found in site-packages")
-
-
 def load_panda() -> tuple[pin.Model, pin.Data]:
-    """Load the Panda URDF from example-robot-data."""
-    share = find_robots_share()
-    urdf = share / "example-robot-data" / "robots" / URDF_RELPATH
-    model = pin.buildModelFromUrdf(str(urdf))
+    """Load the Panda URDF from example-robot-data, through prowam's robot registry."""
+    model = load_robot(ROBOT_NAME).model
     assert [model.names[i] for i in range(1, model.njoints)] == JOINT_NAMES, list(model.names)
     return model, model.createData()
 
