@@ -38,11 +38,12 @@ from __future__ import annotations
 
 import re
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from prowam_data.constants import ACTION, OBS_IMAGES_PREFIX
+from prowam_data.tomlconfig import check_keys, dataclass_from, typed
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 FIELD_RE = re.compile(r"^(?P<name>[a-z_]+)(?:\[(?P<start>-?\d*)(?P<colon>:)?(?P<stop>-?\d*)\])?$")
@@ -178,46 +179,15 @@ class Mapping:
 
 
 def _check_keys(where: str, table: dict[str, Any], allowed: set[str], path: Path) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise MappingError(
-            f"{path}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} in [{where}] "
-            f"(allowed: {', '.join(sorted(allowed))})"
-        )
+    check_keys(MappingError, path, where, table, allowed)
 
 
-def _typed(path: Path, where: str, key: str, value: Any, kind: type | tuple[type, ...]) -> Any:
-    ok = isinstance(value, kind) and not (isinstance(value, bool) and kind in (int, float, (int, float)))
-    if not ok:
-        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
-        raise MappingError(f"{path}: [{where}] {key} = {value!r} should be {names}")
-    return value
+def _typed(path: Path, where: str, key: str, value: Any, kind: Any) -> Any:
+    return typed(MappingError, path, where, key, value, kind)
 
 
 def _dataclass_from(cls: type, table: dict[str, Any], where: str, path: Path, **fixed: Any) -> Any:
-    allowed = {f.name for f in fields(cls)} - set(fixed)
-    _check_keys(where, table, allowed, path)
-    kwargs: dict[str, Any] = dict(fixed)
-    for f in fields(cls):
-        if f.name not in table or f.name in fixed:
-            continue
-        value = table[f.name]
-        default = f.default
-        if isinstance(default, tuple):
-            _typed(path, where, f.name, value, list)
-            for v in value:
-                _typed(path, where, f.name, v, str)
-            value = tuple(value)
-        elif isinstance(default, bool):
-            _typed(path, where, f.name, value, bool)
-        elif isinstance(default, float) or (default is None and f.name.endswith("_s")):
-            value = float(_typed(path, where, f.name, value, (int, float)))
-        elif isinstance(default, int):
-            _typed(path, where, f.name, value, int)
-        elif isinstance(default, str) or default is None:
-            _typed(path, where, f.name, value, str)
-        kwargs[f.name] = value
-    return cls(**kwargs)
+    return dataclass_from(cls, table, where, path, MappingError, **fixed)
 
 
 def _validate_feature(feat: FeatureMap, path: Path) -> None:
@@ -285,7 +255,7 @@ def parse_mapping(table: dict[str, Any], path: Path) -> Mapping:
     stamp = _typed(path, "sync", "stamp", sync.get("stamp", "header"), str)
     if stamp not in STAMPS:
         raise MappingError(f"{path}: [sync] stamp = {stamp!r}; expected one of {STAMPS}")
-    staleness = float(_typed(path, "sync", "max_staleness_s", sync.get("max_staleness_s", 0.1), (int, float)))
+    staleness = _typed(path, "sync", "max_staleness_s", sync.get("max_staleness_s", 0.1), float)
     if staleness <= 0:
         raise MappingError(f"{path}: [sync] max_staleness_s = {staleness} must be > 0")
 
