@@ -13,8 +13,6 @@ from prowam_cli.main import build_parser, main
 
 COMMANDS = ("ingest", "label-gates", "label-prefix", "train", "eval", "inspect")
 NOT_BUILT = {
-    "label-gates": ["label-gates", "ds"],
-    "label-prefix": ["label-prefix", "ds"],
     "train": ["train", "ds", "--stage", "progress", "--out", "run"],
     "eval": ["eval", "run"],
 }

@@ -30,11 +30,10 @@ def load(root: Path):  # noqa: ANN201 - LeRobotDataset
     return LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
 
 
-@pytest.fixture(scope="module")
-def mcap_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("sample") / "dataset"
-    assert main(["ingest", str(SAMPLE / "mcap"), "--mapping", str(MAPPING), "--out", str(out)]) == 0
-    return out
+@pytest.fixture
+def mcap_dataset(sample_dataset: Path) -> Path:
+    """The MCAP sample, ingested once per session (tests/conftest.py)."""
+    return sample_dataset
 
 
 def mcap_messages(path: Path) -> dict[str, list[tuple[int, int | None, object]]]:
