@@ -1,24 +1,79 @@
-"""``prowam train DATASET_DIR --stage progress|wam --out RUN_DIR``."""
+"""``prowam train DATASET_DIR --stage progress|wam --out RUN_DIR``.
+
+Stage 1 (``--stage progress``) trains the SS-DTPE progress encoder alone on a dataset
+with prefix targets (``prowam label-prefix``). Stage 2 (``--stage wam``) is not built yet.
+
+Usage examples:
+    prowam train runs/sample/dataset --stage progress --out runs/sample/progress
+    prowam train ds --stage progress --out run --config configs/progress_paper.toml --device cuda
+    prowam train ds --stage progress --out run --resume          # after an interruption
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import sys
 from pathlib import Path
 
-from prowam_cli._common import not_built_run
+from prowam_cli._common import EXIT_OK, fail, not_built_run
 
 HELP = "train stage 1 (SS-DTPE progress encoder) or stage 2 (joint WAM with HPIM)"
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("train", help=f"{HELP} [not built yet]", description=HELP)
+    p = subparsers.add_parser(
+        "train",
+        help=HELP,
+        description=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("dataset", type=Path, metavar="DATASET_DIR")
     p.add_argument("--stage", choices=("progress", "wam"), required=True)
     p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR")
-    p.add_argument("--config", type=Path)
-    p.add_argument("--progress", type=Path, metavar="STAGE1_RUN_DIR")
+    p.add_argument(
+        "--config", type=Path, help="TOML with [model] (preset = cpu|paper, SSDTPEConfig fields) and [train]"
+    )
+    p.add_argument("--progress", type=Path, metavar="STAGE1_RUN_DIR", help="stage 2: the frozen SS-DTPE run")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--steps", type=int, help="override [train] steps")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    return not_built_run("train")
+    if args.stage == "wam":
+        return not_built_run("train --stage wam")
+    from prowam_data.labels import DatasetError
+    from prowam_model.checkpoint import CheckpointError
+    from prowam_model.data import DataError
+    from prowam_model.text import TextError
+    from prowam_model.train_progress import TrainConfigError, load_config, train_progress
+
+    try:
+        model_cfg, train_cfg = load_config(args.config)
+        if args.steps:
+            train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
+        result = train_progress(
+            args.dataset,
+            args.out,
+            model_cfg,
+            train_cfg,
+            device=args.device,
+            resume=args.resume,
+            progress=sys.stderr.isatty(),
+        )
+    except (TrainConfigError, DataError, DatasetError, TextError, CheckpointError, FileExistsError) as err:
+        return fail(str(err))
+    except ValueError as err:
+        return fail(f"{args.config or 'config'}: {err}")
+    first, last = result.losses[0], result.losses[-1]
+    print(
+        f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} "
+        f"(sem {first['sem']:.4f} -> {last['sem']:.4f}, temp {first['temp']:.4f} -> {last['temp']:.4f})"
+    )
+    print(
+        f"train episodes {result.train_episodes}, held out {result.val_episodes}; "
+        f"checkpoint {result.run / 'checkpoints' / 'last'}"
+    )
+    return EXIT_OK

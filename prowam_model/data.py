@@ -1,0 +1,216 @@
+"""Episodes of a labeled LeRobot dataset as tensors, and windows for truncated backprop.
+
+Every batch row walks whole episodes from t = 0 in consecutive windows of W frames,
+carrying the (detached) recurrent state from one window to the next; an episode
+that ends inside a window is padded (``valid`` False) and the next one starts the
+next window with ``is_first`` True, so a window never starts mid-episode with a
+fresh state and a row's text never changes inside a window.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from prowam_data.constants import ACTION, OBS_IMAGES_PREFIX, PREFIX_MASK, PREFIX_TARGET, PROGRESS_TIME
+
+_FRAMES: dict[tuple[object, ...], torch.Tensor] = {}  # decoded, resized frames by (video, mtime, span, size)
+
+
+class DataError(ValueError):
+    """A dataset that lacks what training needs (the message says what is missing)."""
+
+
+@dataclass
+class EpisodeData:
+    episode_index: int
+    task: str
+    images: torch.Tensor  # uint8 (T, 3, H, W), resized to the model's input
+    prev_action: torch.Tensor  # float32 (T, A) normalised a_{t-1}; row 0 is unused (start token)
+    prefix_target: torch.Tensor  # float32 (T, M_max)
+    prefix_mask: torch.Tensor  # bool (M_max,) of this episode's task
+    progress_time: torch.Tensor  # float32 (T,) r_t
+    valid: torch.Tensor  # bool (T,)
+
+    @property
+    def length(self) -> int:
+        return self.images.shape[0]
+
+
+def _column(table: object, key: str) -> np.ndarray:
+    values = np.asarray(table[key], dtype=np.float32)  # type: ignore[index]
+    return values.reshape(len(values), -1)
+
+
+def load_episodes(root: Path, image_key: str | None, image_size: tuple[int, int]) -> list[EpisodeData]:
+    """Every episode of ``root`` with its frames decoded once (one pass per video)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    from prowam_data.labels.dataset_io import repo_id_of, require_dataset
+
+    root = Path(root)
+    require_dataset(root)
+    ds = LeRobotDataset(repo_id_of(root), root=root, video_backend="pyav")
+    features = ds.meta.features
+    missing = [k for k in (PREFIX_TARGET, PREFIX_MASK, PROGRESS_TIME, ACTION) if k not in features]
+    if missing:
+        hint = " (run `prowam label-prefix` first)" if PREFIX_TARGET in missing else ""
+        raise DataError(f"{root}: no {', '.join(missing)} feature{hint}")
+    cams = [k for k in ds.meta.video_keys if k.startswith(OBS_IMAGES_PREFIX)]
+    if image_key is None:
+        if not cams:
+            raise DataError(f"{root}: no camera feature ({OBS_IMAGES_PREFIX}<cam>) to train on")
+        image_key = cams[0]
+    elif image_key not in cams:
+        raise DataError(f"{root}: no video feature {image_key!r} (cameras: {', '.join(cams) or 'none'})")
+    table = ds.hf_dataset.with_format(None)
+    ep_col = np.asarray(table["episode_index"])
+    stats = ds.meta.stats[ACTION]
+    a_mean = np.asarray(stats["mean"], dtype=np.float32)
+    a_std = np.maximum(np.asarray(stats["std"], dtype=np.float32), 1e-6)
+    actions = (_column(table, ACTION) - a_mean) / a_std
+    target = _column(table, PREFIX_TARGET)
+    mask = _column(table, PREFIX_MASK) > 0.5
+    r = _column(table, PROGRESS_TIME)[:, 0]
+    tasks = {int(i): str(t) for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"], strict=True)}
+    task_col = np.asarray(table["task_index"])
+    episodes = []
+    for row in ds.meta.episodes:
+        ep = int(row["episode_index"])
+        rows = np.flatnonzero(ep_col == ep)
+        start = float(row[f"videos/{image_key}/from_timestamp"])
+        stamps = [start + k / ds.meta.fps for k in range(len(rows))]
+        video = root / ds.meta.get_video_file_path(ep, image_key)
+        key = (str(video.resolve()), video.stat().st_mtime_ns, start, len(rows), tuple(image_size))
+        if key not in _FRAMES:  # decoded once per process (training runs, eval, probes reuse them)
+            frames = decode_video_frames(video, stamps, ds.tolerance_s, backend="pyav", return_uint8=True)
+            if tuple(frames.shape[-2:]) != tuple(image_size):  # (T, 3, h, w) -> (T, 3, H, W)
+                frames = F.interpolate(
+                    frames.float(), size=image_size, mode="bilinear", antialias=True, align_corners=False
+                )
+                frames = frames.round().clamp(0, 255).to(torch.uint8)
+            _FRAMES[key] = frames.contiguous()
+        frames = _FRAMES[key]
+        prev = np.zeros_like(actions[rows])
+        prev[1:] = actions[rows][:-1]  # a_{t-1}
+        episodes.append(
+            EpisodeData(
+                episode_index=ep,
+                task=tasks[int(task_col[rows[0]])],
+                images=frames,
+                prev_action=torch.from_numpy(prev),
+                prefix_target=torch.from_numpy(target[rows]),
+                prefix_mask=torch.from_numpy(mask[rows[0]]),
+                progress_time=torch.from_numpy(r[rows]),
+                valid=torch.ones(len(rows), dtype=torch.bool),
+            )
+        )
+    return episodes
+
+
+def split_episodes(indices: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """A deterministic held-out split (at least one episode on each side when possible)."""
+    order = np.random.default_rng(seed).permutation(sorted(indices)).tolist()
+    n_val = min(max(1, round(val_fraction * len(order))), len(order) - 1) if len(order) > 1 else 0
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
+@dataclass
+class Window:
+    """One training window per batch row (padded frames have valid False)."""
+
+    images: torch.Tensor  # float32 (B, W, 3, H, W) in [0, 1]
+    prev_action: torch.Tensor  # (B, W, A)
+    is_first: torch.Tensor  # bool (B, W)
+    t: torch.Tensor  # long (B, W) frame index in its episode
+    t_norm: torch.Tensor  # (B, W) t / mean training episode length
+    r: torch.Tensor  # (B, W) r_t
+    prefix_target: torch.Tensor  # (B, W, M_max)
+    prefix_mask: torch.Tensor  # bool (B, M_max)
+    valid: torch.Tensor  # bool (B, W)
+    episode: torch.Tensor  # long (B,) dataset episode index of each row
+    tasks: list[str]  # (B,)
+
+
+class WindowStream:
+    """B rows, each cycling through its own shuffled order of the episodes, W frames at a time.
+
+    The schedule is a pure function of (seed, step), so a resumed run sees the same windows.
+    """
+
+    def __init__(self, episodes: list[EpisodeData], batch: int, window: int, seed: int) -> None:
+        self.episodes = episodes
+        self.batch = batch
+        self.window = window
+        self.seed = seed
+        self.mean_length = float(np.mean([e.length for e in episodes]))
+        # per row: the sequence of (episode position, start frame) windows, extended lazily
+        self._plans: list[list[tuple[int, int]]] = [[] for _ in range(batch)]
+        self._cycles = [0] * batch
+
+    def _extend(self, row: int) -> None:
+        rng = np.random.default_rng([self.seed, row, self._cycles[row]])
+        self._cycles[row] += 1
+        for e in rng.permutation(len(self.episodes)).tolist():
+            self._plans[row].extend((e, s) for s in range(0, self.episodes[e].length, self.window))
+
+    def at(self, step: int) -> Window:
+        """The windows of training step ``step`` (0-based)."""
+        rows = []
+        for b in range(self.batch):
+            while len(self._plans[b]) <= step:
+                self._extend(b)
+            rows.append(self._plans[b][step])
+        return self._collate(rows)
+
+    def _collate(self, rows: list[tuple[int, int]]) -> Window:
+        w = self.window
+        first = self.episodes[0]
+        b = len(rows)
+        images = torch.zeros(b, w, *first.images.shape[1:], dtype=torch.uint8)
+        prev = torch.zeros(b, w, first.prev_action.shape[1])
+        is_first = torch.zeros(b, w, dtype=torch.bool)
+        t = torch.zeros(b, w, dtype=torch.long)
+        r = torch.zeros(b, w)
+        target = torch.zeros(b, w, first.prefix_target.shape[1])
+        mask = torch.zeros(b, first.prefix_mask.shape[0], dtype=torch.bool)
+        valid = torch.zeros(b, w, dtype=torch.bool)
+        episode = torch.zeros(b, dtype=torch.long)
+        tasks = []
+        for i, (e, s) in enumerate(rows):
+            ep = self.episodes[e]
+            n = min(w, ep.length - s)
+            images[i, :n] = ep.images[s : s + n]
+            prev[i, :n] = ep.prev_action[s : s + n]
+            t[i, :n] = torch.arange(s, s + n)
+            t[i, n:] = s + n - 1
+            r[i, :n] = ep.progress_time[s : s + n]
+            target[i, :n] = ep.prefix_target[s : s + n]
+            mask[i] = ep.prefix_mask
+            valid[i, :n] = ep.valid[s : s + n]
+            is_first[i, 0] = s == 0
+            episode[i] = ep.episode_index
+            tasks.append(ep.task)
+        return Window(
+            images=images.float() / 255.0,
+            prev_action=prev,
+            is_first=is_first,
+            t=t,
+            t_norm=t.float() / self.mean_length,
+            r=r,
+            prefix_target=target,
+            prefix_mask=mask,
+            valid=valid,
+            episode=episode,
+            tasks=tasks,
+        )
+
+
+def write_split(path: Path, train: list[int], val: list[int], seed: int) -> None:
+    path.write_text(json.dumps({"train": train, "val": val, "seed": seed}, indent=2) + "\n")

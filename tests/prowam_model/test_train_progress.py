@@ -1,0 +1,144 @@
+"""Stage-1 training end to end on the sample with a tiny config: loss falls, resume is exact,
+eval writes its metrics, and bad configs or unlabeled datasets fail with one line."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from prowam_cli.main import main
+from prowam_model.ss_dtpe import SSDTPEConfig
+from prowam_model.train_progress import TrainConfig, train_progress
+
+TINY = SSDTPEConfig.cpu_preset(
+    hidden=16, heads=2, ffn_mult=2, progress_tokens=2, mamba_state=4, obs_channels=8, image_size=(32, 32), temp_dim=8
+)
+TINY_TRAIN = TrainConfig(steps=6, batch_size=2, window=4, lr=1e-3, checkpoint_every=3, log_every=1)
+CONFIG_TOML = """
+[model]
+preset = "cpu"
+hidden = 16
+heads = 2
+ffn_mult = 2
+progress_tokens = 2
+mamba_state = 4
+obs_channels = 8
+image_size = [32, 32]
+temp_dim = 8
+
+[train]
+steps = 30
+batch_size = 2
+window = 8
+lr = 3e-3
+checkpoint_every = 30
+log_every = 1
+"""
+
+
+@pytest.fixture(scope="module")
+def labeled(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("progress") / "dataset"
+    shutil.copytree(sample_dataset, root)
+    assert main(["label-prefix", str(root)]) == 0
+    return root
+
+
+def weights(run: Path) -> dict[str, torch.Tensor]:
+    return load_file(run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+
+
+def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path) -> None:
+    full = train_progress(labeled, tmp_path / "full", TINY, TINY_TRAIN)
+    assert full.steps == 6
+    part = train_progress(labeled, tmp_path / "part", TINY, TINY_TRAIN, stop_after=3)
+    assert part.steps == 3 and (tmp_path / "part" / "checkpoints" / "000003").is_dir()
+    resumed = train_progress(labeled, tmp_path / "part", TINY, TINY_TRAIN, resume=True)
+    assert resumed.steps == 6
+    a, b = weights(tmp_path / "full"), weights(tmp_path / "part")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    split = json.loads((tmp_path / "full" / "split.json").read_text())
+    assert split["val"] and not set(split["val"]) & set(split["train"])
+    with pytest.raises(FileExistsError, match="not empty; pass --resume"):
+        train_progress(labeled, tmp_path / "full", TINY, TINY_TRAIN)
+
+
+def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(CONFIG_TOML)
+    run = tmp_path / "run"
+    assert main(["train", str(labeled), "--stage", "progress", "--out", str(run), "--config", str(cfg)]) == 0
+    assert "trained" in capsys.readouterr().out
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 30
+    first = sum(r["total"] for r in log[:5]) / 5
+    last = sum(r["total"] for r in log[-5:]) / 5
+    assert last < first, (first, last)
+    assert main(["eval", str(run), str(labeled), "--stage", "progress"]) == 0
+    metrics = json.loads((run / "eval_progress" / "metrics.json").read_text())
+    assert metrics["episodes"] == json.loads((run / "split.json").read_text())["val"]
+    for m in metrics["per_episode"].values():
+        assert -1.0 <= m["spearman"] <= 1.0 and 0.0 <= m["backward_fraction"] <= 1.0
+    assert (run / "eval_progress" / "progress_curves.png").exists()
+    assert (run / "eval_progress" / "progress_similarity.png").exists()
+    saved = json.loads((run / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert SSDTPEConfig.from_dict(saved["model"]).hidden == 16
+
+
+@pytest.mark.parametrize(
+    ("toml", "match"),
+    [
+        ("[train]\nstepz = 3\n", "unknown key stepz in \\[train\\]"),
+        ("[model]\nhidden = 30\nheads = 4\n", "divisible by heads"),
+        ('[model]\npreset = "huge"\n', "preset = 'huge'"),
+        ("[train]\nsteps = 0\n", "steps = 0 must be >= 1"),
+        ("[model]\naggregator = 'gru'\n", "aggregator"),
+    ],
+)
+def test_bad_config_one_line(
+    labeled: Path, tmp_path: Path, toml: str, match: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(toml)
+    rc = main(["train", str(labeled), "--stage", "progress", "--out", str(tmp_path / "r"), "--config", str(cfg)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1, err
+    assert re.search(match, err), err
+    assert not (tmp_path / "r").exists()
+
+
+def test_dataset_without_prefix_targets(
+    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(["train", str(sample_dataset), "--stage", "progress", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1
+    assert "no prowam.prefix_target" in err and "label-prefix" in err
+
+
+def test_every_variant_trains_a_step(labeled: Path, tmp_path: Path) -> None:
+    for i, change in enumerate(
+        [
+            {"aggregator": "lstm"},
+            {"aggregator": "transformer"},
+            {"aggregator": "none"},
+            {"inputs": "time_only"},
+            {"use_temp": False, "use_ord": False},
+        ]
+    ):
+        res = train_progress(
+            labeled,
+            tmp_path / f"v{i}",
+            dataclasses.replace(TINY, **change),
+            dataclasses.replace(TINY_TRAIN, steps=2, checkpoint_every=2),
+        )
+        assert res.steps == 2 and all(torch.isfinite(torch.tensor(r["total"])) for r in res.losses)
