@@ -94,7 +94,7 @@ def main() -> int:
             # which needs the episode's length T (unknown online): the stronger, privileged baseline
             mean_len = float(np.mean([len(stages[e]) for e in train_ids]))
             for label, f in (
-                ("time t / mean train length", lambda n: np.arange(n) / mean_len),
+                ("time t / mean train length", lambda n, m=mean_len: np.arange(n) / m),
                 ("normalised time r_t = t/(T-1)", lambda n: np.linspace(0, 1, n)),
             ):
                 r_feats["train"] = np.concatenate([f(len(stages[e])) for e in train_ids])[:, None]
