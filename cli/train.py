@@ -44,6 +44,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.stage == "wam":
         return not_built_run("train --stage wam")
+    from prowam_data.fsutil import LockedError
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
     from prowam_model.data import DataError
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             progress=sys.stderr.isatty(),
         )
-    except (TrainConfigError, DataError, DatasetError, TextError, CheckpointError, FileExistsError) as err:
+    except (TrainConfigError, DataError, DatasetError, TextError, CheckpointError, FileExistsError, LockedError) as err:
         return fail(str(err))
     except ValueError as err:
         return fail(f"{args.config or 'config'}: {err}")

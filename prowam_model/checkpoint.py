@@ -90,18 +90,27 @@ def _pretrained(path: Path) -> Path:
     return path / "pretrained_model" if (path / "pretrained_model").is_dir() else path
 
 
-def load_weights(model: torch.nn.Module, path: Path) -> None:
-    """Load safetensors weights into ``model`` (strict: names and shapes must match)."""
+def read_weights(path: Path) -> dict[str, torch.Tensor]:
+    """The safetensors weights of a checkpoint; pickles and corrupt files are refused."""
     f = _pretrained(path) / MODEL_FILE
     if not f.is_file():
         pickles = sorted(p.name for p in _pretrained(path).glob("*") if p.suffix in (".pt", ".pth", ".bin", ".pkl"))
         found = f" (found {', '.join(pickles)}: pickled checkpoints are never loaded)" if pickles else ""
         raise CheckpointError(f"{f}: no safetensors weights{found}")
     try:
-        state = load_file(f)
+        return load_file(f)
     except Exception as err:  # safetensors raises its own error types on corrupt files
         raise CheckpointError(f"{f}: not a safetensors file ({type(err).__name__}: {err})") from err
-    missing, unexpected = model.load_state_dict(state, strict=False)
+
+
+def load_weights(model: torch.nn.Module, path: Path, state: dict[str, torch.Tensor] | None = None) -> None:
+    """Load safetensors weights into ``model`` (strict: names and shapes must match)."""
+    f = _pretrained(path) / MODEL_FILE
+    state = read_weights(path) if state is None else state
+    try:
+        missing, unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as err:  # shape mismatches
+        raise CheckpointError(f"{f}: weights do not fit the model ({str(err).splitlines()[-1].strip()})") from err
     if missing or unexpected:
         raise CheckpointError(f"{f}: weights do not fit the model (missing {missing[:3]}, unexpected {unexpected[:3]})")
 

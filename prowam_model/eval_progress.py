@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from prowam_model.checkpoint import CheckpointError, last_checkpoint, load_weights, read_config
+from prowam_model.checkpoint import CheckpointError, last_checkpoint, load_weights, read_config, read_weights
 from prowam_model.data import EpisodeData, load_episodes
 from prowam_model.text import TextEncoder, load_text_encoder
 from prowam_model.train_progress import ProgressModel, TaskText, build_model, task_text
@@ -41,8 +41,12 @@ def load_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, Any],
     config = read_config(ckpt)
     if config.get("stage") != "progress":
         raise CheckpointError(f"{ckpt}: a {config.get('stage')!r} checkpoint, not a progress (stage 1) one")
+    weights = read_weights(ckpt)  # refuse pickles before anything else
+    missing = [k for k in ("model", "action_dim", "text_encoder", "dataset") if k not in config]
+    if missing:
+        raise CheckpointError(f"{ckpt}: config.json lacks {', '.join(missing)}")
     model = build_model(config)
-    load_weights(model, ckpt)
+    load_weights(model, ckpt, weights)
     model.eval()
     return config, model, ckpt
 
@@ -50,7 +54,7 @@ def load_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, Any],
 def _text_encoder(config: dict[str, Any]) -> TextEncoder:
     enc = load_text_encoder(config["text_encoder"])
     if enc.learned:
-        enc._vocab.update(config.get("text_vocab", {}))
+        enc.vocab.update(config.get("text_vocab", {}))
     return enc
 
 

@@ -130,7 +130,7 @@ class TextEncoder:
     tokenizer: TextTokenizer
     _model: object | None = None  # a transformers model, or None for "learned"
     _hf_tokenizer: object | None = None
-    _vocab: dict[str, int] = field(default_factory=dict)  # "learned": word -> row of a learned table
+    vocab: dict[str, int] = field(default_factory=dict)  # "learned": word -> row of a learned table
     _cache: dict[str, TextFeatures] = field(default_factory=dict)
 
     @property
@@ -146,7 +146,7 @@ class TextEncoder:
     def _encode(self, text: str) -> TextFeatures:
         tokens = self.tokenizer.tokens(text)
         if self._model is None:
-            ids = torch.tensor([self._vocab.setdefault(t, len(self._vocab)) for t in tokens], dtype=torch.float32)
+            ids = torch.tensor([self.vocab.setdefault(t, len(self.vocab)) for t in tokens], dtype=torch.float32)
             return TextFeatures(tokens, ids[:, None])  # (M, 1) token ids; embedded by the model
         batch = self._hf_tokenizer(text, return_tensors="pt", return_special_tokens_mask=True)  # type: ignore[operator]
         special = batch.pop("special_tokens_mask")[0].bool()

@@ -69,8 +69,8 @@ def load_config(path: Path | None) -> tuple[SSDTPEConfig, TrainConfig]:
     """[model] (``preset = "cpu" | "paper"`` plus any SSDTPEConfig field) and [train] from TOML."""
     from prowam_data.tomlconfig import check_keys, dataclass_from
 
-    if path is None:
-        return SSDTPEConfig.cpu_preset(), TrainConfig(lr=1e-3)
+    if path is None:  # the CPU default, as configs/progress_cpu.toml
+        return SSDTPEConfig.cpu_preset(), TrainConfig(steps=1200, lr=1e-3, checkpoint_every=200)
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as err:
@@ -137,7 +137,7 @@ def task_text(encoder: TextEncoder, episodes: list[EpisodeData], dataset: Path) 
         padded[:m] = enc.features
         feats[ep.task] = padded
         masks[ep.task] = ep.prefix_mask
-    vocab = len(encoder._vocab) if encoder.learned else 0
+    vocab = len(encoder.vocab) if encoder.learned else 0
     return TaskText(feats, masks, vocab, encoder.dim)
 
 
@@ -240,10 +240,26 @@ def train_progress(
     stop_after: int | None = None,
 ) -> TrainResult:
     """Train SS-DTPE on ``dataset`` into ``run``; ``stop_after`` ends early (tests of resume)."""
+    from prowam_data.fsutil import exclusive_lock
+
+    run = Path(run)
+    with exclusive_lock(run):  # one trainer per run directory
+        return _train(dataset, run, model_cfg, train_cfg, device, resume, progress, stop_after)
+
+
+def _train(
+    dataset: Path,
+    run: Path,
+    model_cfg: SSDTPEConfig,
+    train_cfg: TrainConfig,
+    device: str,
+    resume: bool,
+    progress: bool,
+    stop_after: int | None,
+) -> TrainResult:
     from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
-    run = Path(run)
     dev = torch.device(device)
     set_seed(train_cfg.seed)
     episodes = load_episodes(dataset, train_cfg.image_key or None, tuple(model_cfg.image_size))
@@ -265,7 +281,7 @@ def train_progress(
         "train": dataclasses.asdict(train_cfg),
         "action_dim": action_dim,
         "text_encoder": text_encoder.name,
-        "text_vocab": dict(text_encoder._vocab) if text_encoder.learned else {},
+        "text_vocab": dict(text_encoder.vocab) if text_encoder.learned else {},
         "image_key": train_cfg.image_key,
         "train_episodes": train_ids,
         "val_episodes": val_ids,

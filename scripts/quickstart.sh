@@ -2,7 +2,8 @@
 # The main job end to end on the committed sample data (nothing to invent):
 # ingest the MCAP sample into runs/sample/dataset, label it (interaction-anchor gate
 # targets, instruction-prefix targets), then show what was written.
-# Later stages (train, eval) join here as they are built.
+# Then stage 1: train the SS-DTPE progress encoder (CPU preset, about 3 minutes) and
+# evaluate it on the held-out episodes. Stage 2 (the WAM) joins here when it is built.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 prowam=".venv/bin/prowam"
@@ -12,3 +13,6 @@ out="runs/sample/dataset"
 "$prowam" label-gates "$out" --config sample_data/labels.toml --plots runs/sample/gate_plots
 "$prowam" label-prefix "$out"
 "$prowam" inspect "$out"
+rm -rf runs/sample/progress
+"$prowam" train "$out" --stage progress --out runs/sample/progress
+"$prowam" eval runs/sample/progress "$out" --stage progress

@@ -126,19 +126,34 @@ def test_dataset_without_prefix_targets(
 
 
 def test_every_variant_trains_a_step(labeled: Path, tmp_path: Path) -> None:
-    for i, change in enumerate(
-        [
-            {"aggregator": "lstm"},
-            {"aggregator": "transformer"},
-            {"aggregator": "none"},
-            {"inputs": "time_only"},
-            {"use_temp": False, "use_ord": False},
-        ]
-    ):
+    variants = [
+        ({"aggregator": "lstm"}, {}),
+        ({"aggregator": "transformer"}, {}),
+        ({"aggregator": "none"}, {}),
+        ({"inputs": "time_only"}, {}),
+        ({"use_temp": False, "use_ord": False}, {}),
+        ({}, {"text_encoder": "learned"}),
+    ]  # the built-in text fallback: learned word embeddings
+    for i, (model_change, train_change) in enumerate(variants):
         res = train_progress(
             labeled,
             tmp_path / f"v{i}",
-            dataclasses.replace(TINY, **change),
-            dataclasses.replace(TINY_TRAIN, steps=2, checkpoint_every=2),
+            dataclasses.replace(TINY, **model_change),
+            dataclasses.replace(TINY_TRAIN, steps=2, checkpoint_every=2, **train_change),
         )
         assert res.steps == 2 and all(torch.isfinite(torch.tensor(r["total"])) for r in res.losses)
+    # the learned-text run evaluates with its saved vocabulary
+    assert main(["eval", str(tmp_path / "v5"), str(labeled), "--stage", "progress"]) == 0
+
+
+def test_committed_configs_load() -> None:
+    from prowam_model.train_progress import load_config
+
+    repo = Path(__file__).resolve().parents[2]
+    cpu_model, cpu_train = load_config(repo / "configs" / "progress_cpu.toml")
+    default_model, default_train = load_config(None)
+    assert cpu_model == default_model and cpu_train == default_train  # the file documents the default
+    paper_model, paper_train = load_config(repo / "configs" / "progress_paper.toml")
+    assert (paper_model.hidden, paper_model.heads, paper_model.progress_tokens) == (256, 8, 8)
+    assert (paper_model.mamba_state, paper_model.mamba_conv, paper_model.mamba_expand) == (16, 4, 2)
+    assert (paper_model.tau_p, paper_model.lambda_ord, paper_train.lr) == (0.1, 0.2, 1e-4)
