@@ -147,3 +147,33 @@ def test_usage_errors(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as info:
         main(["ingest", "--workers"])
     assert info.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        ('[features."observation.images.../../etc"]\ntopic = "/cam/compressed"\n', r"must match \[A-Za-z0-9_.-\]\+"),
+        ('[features."../escape"]\ntopic = "/cmd"\n', r"must match \[A-Za-z0-9_.-\]\+"),
+        ("[dataset]\nfpz = 3\n", "unknown key fpz"),
+    ],
+)
+def test_unsafe_or_unknown_mapping_keys(
+    write_episode: WriteEpisode,
+    mapping_file: Path,
+    tmp_path: Path,
+    extra: str,
+    match: str,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    log = write_episode("good")
+    text = mapping_file.read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        text.replace("[dataset]\nfps = 10\n", "[dataset]\nfps = 10\n" + extra.split("\n", 1)[1])
+        if extra.startswith("[dataset]")
+        else text + extra
+    )
+    rc, _, err = run_cli(ingest_args(log, bad, tmp_path / "ds"), capsys)
+    assert rc == 1 and len(err.strip().splitlines()) == 1, err
+    assert re.search(match, err) and str(bad) in err
+    assert not (tmp_path / "ds").exists()
