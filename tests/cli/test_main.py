@@ -13,8 +13,8 @@ from prowam_cli.main import build_parser, main
 
 COMMANDS = ("ingest", "label-gates", "label-prefix", "train", "eval", "inspect")
 NOT_BUILT = {
-    "train": ["train", "ds", "--stage", "progress", "--out", "run"],
-    "eval": ["eval", "run"],
+    "train --stage wam": ["train", "ds", "--stage", "wam", "--out", "run"],
+    "eval --stage wam / --env": ["eval", "run", "--stage", "wam"],
 }
 
 

@@ -128,15 +128,17 @@ def test_sigkill_labeling_then_rerun(logs: tuple[Path, Path], tmp_path: Path) ->
         shutil.copytree(base, ds)
         # kill somewhere in label-gates, or in label-prefix after a finished label-gates
         gates_s = full_s / 2
-        if delay < gates_s:
+        in_gates = delay < gates_s
+        if in_gates:
             kill_at(["label-gates", str(ds), *label], float(delay))
         else:
             assert run("label-gates", str(ds), *label).returncode == 0
             kill_at(["label-prefix", str(ds), "--tokenizer", "words"], float(delay - gates_s))
         # whatever the kill hit, the dataset opens with all its episodes ...
         assert frames_of(ds)["_episodes"][0] == 4
-        # ... and the rerun gives exactly the uninterrupted labels
-        assert run("label-gates", str(ds), *label).returncode == 0
+        # ... and rerunning the killed command (and what follows it) gives exactly the uninterrupted labels
+        if in_gates:
+            assert run("label-gates", str(ds), *label).returncode == 0
         assert run("label-prefix", str(ds), "--tokenizer", "words").returncode == 0
         assert digest(ds) == digest(reference), (k, delay)
         assert not list(tmp_path.glob(f".ds{k}.prowam-labels*"))  # a rerun cleans a killed run's leftovers
