@@ -40,9 +40,11 @@ def exclusive_lock(target: Path) -> Iterator[None]:
         fh.truncate()
         fh.write(str(os.getpid()))
         fh.flush()
-        yield
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
+        try:
+            yield
+        finally:  # removed while still held, so no other process can take the old file's lock
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
     finally:
         fh.close()
 

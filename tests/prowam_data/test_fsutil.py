@@ -39,3 +39,10 @@ def test_lock_refuses_second_holder_and_cleans_up(tmp_path: Path) -> None:
     assert not lock_path_for(target).exists()
     with exclusive_lock(target):  # free again
         pass
+
+
+def test_lock_file_removed_after_a_failure(tmp_path: Path) -> None:
+    target = tmp_path / "ds"
+    with pytest.raises(RuntimeError, match="boom"), exclusive_lock(target):
+        raise RuntimeError("boom")
+    assert not lock_path_for(target).exists()
