@@ -83,6 +83,8 @@ class LogReader(ABC):
             )
         if bad := [t for t in sorted(wanted) if not self._decodable(t)]:
             raise ReaderError(f"{self.path}: no decoder for the serialization of {', '.join(bad)}")
+        if not wanted:  # (the rosbags readers treat no connections as all of them)
+            return iter(())
         return self._records(self._stream(wanted))
 
     def _records(self, stream: Iterator[RawMessage]) -> Iterator[Record]:

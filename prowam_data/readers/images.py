@@ -5,10 +5,39 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from prowam_data.readers.errors import ReaderError
+from prowam_data.readers.errors import ReaderError, brief
 from prowam_data.readers.records import ImageRecord
 
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
+# OpenCV allocates the picture a JPEG / PNG header declares before decoding it (up to 2**30
+# pixels), so a few corrupt bytes could claim gigabytes; larger than this is refused.
+MAX_PIXELS = 1 << 26  # 67 Mpx, e.g. 8192 x 8192
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def declared_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's SOF header; None when not found."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return None
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
+            pos += 2
+            continue
+        if marker in _JPEG_SOF and pos + 9 <= len(data):
+            return int.from_bytes(data[pos + 7 : pos + 9], "big"), int.from_bytes(data[pos + 5 : pos + 7], "big")
+        if marker in (0xD9, 0xDA):  # end of image, start of scan: no frame header before
+            return None
+        pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+    return None
 
 
 class ImageDecodeError(ReaderError):
@@ -25,7 +54,13 @@ def decode_image(rec: ImageRecord, path_hint: str = "") -> np.ndarray:
     if rec.encoding in ("jpeg", "png"):
         if not rec.data:
             raise fail(f"empty {rec.encoding} data")
-        bgr = cv2.imdecode(np.frombuffer(rec.data, np.uint8), cv2.IMREAD_COLOR)
+        size = declared_size(rec.data)
+        if size is not None and size[0] * size[1] > MAX_PIXELS:
+            raise fail(f"{rec.encoding} header declares {size[0]}x{size[1]} pixels (more than {MAX_PIXELS})")
+        try:
+            bgr = cv2.imdecode(np.frombuffer(rec.data, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error as err:  # e.g. a declared size over OpenCV's own limits
+            raise fail(f"corrupt {rec.encoding} data ({len(rec.data)} bytes): {brief(err)}") from err
         if bgr is None:
             raise fail(f"corrupt {rec.encoding} data ({len(rec.data)} bytes)")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

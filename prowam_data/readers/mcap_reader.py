@@ -14,22 +14,28 @@ from typing import Any
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_ros1.decoder import DecoderFactory as Ros1DecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
-from zstandard import ZstdError
+from zstandard import ZstdError, frame_content_size
 
 from prowam_data.readers.base import LogReader, RawMessage
+from prowam_data.readers.bounded import BoundedFile
 from prowam_data.readers.detect import MCAP_MAGIC
 from prowam_data.readers.errors import ReaderError, brief
 
 log = logging.getLogger(__name__)
 
 # What the mcap library and its decompressors raise on truncated or corrupt bytes.
-_CORRUPT = (McapError, struct.error, EOFError, OSError, ValueError, RuntimeError, ZstdError)
+# KeyError: a chunk's message names a channel the summary lacks.
+_CORRUPT = (McapError, struct.error, EOFError, OSError, ValueError, RuntimeError, OverflowError, KeyError, ZstdError)
+# The mcap library allocates a zstd chunk's declared uncompressed size before decompressing
+# it (when the frame does not say its size); larger than this, a chunk is taken as corrupt.
+_MAX_CHUNK_RATIO = 256  # uncompressed bytes per compressed byte ...
+_MAX_CHUNK_FLOOR = 256 << 20  # ... above this size
 _DECODABLE = {
     (MessageEncoding.CDR, SchemaEncoding.ROS2),
     (MessageEncoding.ROS1, SchemaEncoding.ROS1),
@@ -46,13 +52,13 @@ class JsonDecoderFactory(DecoderFactory):
 class _Scan:
     """One pass over every record of the file: channels, schemas, counts and times."""
 
-    def __init__(self, stream: Any) -> None:
+    def __init__(self, stream: BoundedFile, check_chunk: Callable[[str, int, bytes, int, int], None]) -> None:
         stream.seek(0)
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.counts: Counter[int] = Counter()
         self.times: dict[int, tuple[int, int]] = {}
-        for record in StreamReader(stream, validate_crcs=True).records:
+        for record in self._records(stream, check_chunk):
             if isinstance(record, Schema):
                 self.schemas[record.id] = record
             elif isinstance(record, Channel):
@@ -63,6 +69,15 @@ class _Scan:
                 first, last = self.times.get(cid, (t, t))
                 self.times[cid] = (min(first, t), max(last, t))
 
+    @staticmethod
+    def _records(stream: BoundedFile, check_chunk: Callable[[str, int, bytes, int, int], None]) -> Iterator[Any]:
+        for record in StreamReader(stream, validate_crcs=True, emit_chunks=True, record_size_limit=stream.size).records:
+            if isinstance(record, Chunk):
+                check_chunk(record.compression, record.uncompressed_size, record.data, len(record.data), -1)
+                yield from breakup_chunk(record, validate_crc=True)
+            else:
+                yield record
+
 
 class McapLogReader(LogReader):
     """A standalone .mcap file; uses its summary section when it has a complete one."""
@@ -72,14 +87,15 @@ class McapLogReader(LogReader):
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
         try:
-            self._file = self.path.open("rb")
+            # BoundedFile: reads stop at the end of the file whatever a length field says
+            self._file = BoundedFile(self.path.open("rb"))
         except OSError as err:
             raise ReaderError(f"{self.path}: cannot open ({err.strerror})") from err
         self._factories = [Ros2DecoderFactory(), Ros1DecoderFactory(), JsonDecoderFactory()]
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
         self._scan: _Scan | None = None
         try:
-            self._reader = SeekingReader(self._file, validate_crcs=True)
+            self._reader = SeekingReader(self._file, validate_crcs=True, record_size_limit=self._file.size)
             summary = self._summary()
             if summary is None:
                 log.info("%s: no usable summary section, scanning the whole file", self.path)
@@ -88,6 +104,7 @@ class McapLogReader(LogReader):
                 self._counts: Counter[int] = self._scan.counts
             else:
                 assert summary.statistics is not None
+                self._check_chunks(summary)
                 self._schemas, self._channels = summary.schemas, summary.channels
                 self._counts = Counter(summary.statistics.channel_message_counts)
         except BaseException as err:
@@ -98,6 +115,30 @@ class McapLogReader(LogReader):
 
     def _corrupt(self, err: BaseException) -> ReaderError:
         return ReaderError(f"{self.path}: truncated or corrupt MCAP file (mcap: {brief(err)})")
+
+    def _check_chunk(self, compression: str, declared: int, head: bytes, compressed: int, offset: int) -> None:
+        """Refuse a zstd chunk whose uncompressed size (the frame's, else the declared one) is implausible."""
+        if compression != "zstd":
+            return  # lz4 frames checksum their size; uncompressed chunks were read within the file
+        framed = frame_content_size(head)
+        where = f"chunk at byte {offset}" if offset >= 0 else "a chunk"
+        if framed >= 0 and framed != declared:
+            raise ReaderError(f"{self.path}: corrupt MCAP file ({where} declares {declared} bytes, its data {framed})")
+        if max(framed, declared) > max(_MAX_CHUNK_FLOOR, _MAX_CHUNK_RATIO * compressed):
+            raise ReaderError(
+                f"{self.path}: corrupt MCAP file ({where} declares {declared} uncompressed bytes "
+                f"from {compressed} compressed)"
+            )
+
+    def _check_chunks(self, summary: Summary) -> None:
+        """The chunk records the summary points at, read up to the start of their data."""
+        for index in summary.chunk_indexes:
+            self._file.seek(index.chunk_start_offset)
+            head = self._file.read(9 + 32)
+            opcode, _, _, _, declared, _, comp_len = struct.unpack("<BQQQQII", head)
+            compression = self._file.read(comp_len)
+            (compressed,) = struct.unpack("<Q", self._file.read(8))
+            self._check_chunk(compression.decode(), declared, self._file.read(18), compressed, index.chunk_start_offset)
 
     def _summary(self) -> Summary | None:
         """The summary section, if the file ends properly and it lists every channel."""
@@ -119,7 +160,7 @@ class McapLogReader(LogReader):
 
     def _scanned(self) -> _Scan:
         try:
-            return _Scan(self._file)
+            return _Scan(self._file, self._check_chunk)
         except _CORRUPT as err:
             raise self._corrupt(err) from err
 

@@ -13,11 +13,13 @@ its own and merged in time order.
 from __future__ import annotations
 
 import heapq
+import struct
 from collections import defaultdict
 from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 
+import apsw
 from rosbags.interfaces import Connection, MessageDefinitionFormat
 from rosbags.interfaces.typing import Typesdict
 from rosbags.rosbag1 import Reader as Reader1
@@ -40,11 +42,48 @@ except ImportError:
     from backports import zstd
 
 from prowam_data.readers.base import LogReader, RawMessage
+from prowam_data.readers.bounded import BoundedPath
 from prowam_data.readers.errors import ReaderError, brief
 
 # Used for rosbag2 topics whose storage carries no message definition (Humble and older).
 DEFAULT_ROS2_STORE = Stores.ROS2_HUMBLE
 _IDL_SEP = "=" * 80 + "\n"
+
+# What rosbags' ROS1 reader lets escape on a truncated or corrupt bag besides its ReaderError:
+# struct.error / AssertionError / IndexError from its index parsing, KeyError for index entries
+# that name unknown chunks or connections, UnicodeDecodeError (a ValueError) for header strings,
+# ValueError for an unknown record op, OverflowError / OSError for seeks, and the errors of the
+# bz2 (OSError, EOFError, ValueError) and lz4 (RuntimeError) decompressors.
+_ROS1_CORRUPT = (
+    Reader1Error,
+    struct.error,
+    AssertionError,
+    IndexError,
+    KeyError,
+    ValueError,
+    OverflowError,
+    OSError,
+    EOFError,
+    RuntimeError,
+)
+# ... and its rosbag2 reader: apsw.Error from damaged sqlite files, KeyError / TypeError /
+# ValueError / AttributeError for rows and metadata of the wrong type or shape, the zstd errors
+# of message-compressed bags, and the errors of its MCAP storage parser on truncated files.
+_ROS2_CORRUPT = (
+    Reader2Error,
+    apsw.Error,
+    struct.error,
+    AssertionError,
+    IndexError,
+    KeyError,
+    TypeError,
+    ValueError,
+    AttributeError,
+    OverflowError,
+    OSError,
+    EOFError,
+    zstd.ZstdError,
+)
 
 
 def _embedded_types(conn: Connection) -> Typesdict:
@@ -71,16 +110,19 @@ class RosbagsReader(LogReader):
         self._listing: dict[str, tuple[str, int]] = {}  # metadata.yaml only: topic -> (type, count)
         self._undecodable = ""  # why no message can be decoded (then only topics() works)
         try:
-            self._bag: Reader1 | Reader2 | None = (Reader1 if self._ros1 else Reader2)(self.path)
+            # BoundedPath: reads stop at the end of the file whatever a length field says
+            self._bag: Reader1 | Reader2 | None = (Reader1 if self._ros1 else Reader2)(BoundedPath(self.path))
             self._bag.open()
         except Reader2Error as err:
             if "Serialization format" not in str(err) or not self._read_listing():
                 raise ReaderError(f"{self.path}: bad rosbag2 bag (rosbags: {brief(err)})") from err
             self._bag = None  # a bag in a serialization rosbags cannot decode: list it, do not read it
             self._undecodable = brief(err)
-        except (Reader1Error, OSError, UnicodeDecodeError) as err:
+        except self._corrupt_errors as err:
             kind = "truncated, unindexed or corrupt ROS1 bag" if self._ros1 else "bad rosbag2 bag"
-            raise ReaderError(f"{self.path}: {kind} (rosbags: {brief(err)})") from err
+            raise ReaderError(f"{self.path}: {kind} (rosbags: {type(err).__name__}: {brief(err)})") from err
+        if self._bag is not None:
+            self._check_connections()
         if self._ros1:
             self.format = "ros1"
         else:
@@ -89,14 +131,33 @@ class RosbagsReader(LogReader):
         self._times: dict[str, tuple[int, int]] | None = None
         self._closed = False
 
+    @property
+    def _corrupt_errors(self) -> tuple[type[BaseException], ...]:
+        return _ROS1_CORRUPT if self._ros1 else _ROS2_CORRUPT
+
+    def _check_connections(self) -> None:
+        """Topic names and types must be strings and counts integers (metadata.yaml or .db3 can say otherwise)."""
+        conns = list(self._bag.connections)  # type: ignore[union-attr]
+        if isinstance(self._bag, Reader2):
+            conns += [c for s in self._bag.storage.storages for c in s.connections]  # type: ignore[attr-defined]
+        for c in conns:
+            if not (isinstance(c.topic, str) and isinstance(c.msgtype, str) and type(c.msgcount) is int):
+                self._bag.close()  # type: ignore[union-attr]
+                raise ReaderError(
+                    f"{self.path}: bad connection metadata: topic {c.topic!r}, type {c.msgtype!r}, "
+                    f"message count {c.msgcount!r}"
+                )
+
     def _read_listing(self) -> bool:
         """Topics and counts from metadata.yaml alone; False when it cannot be read."""
         try:
             info = YAML(typ="safe").load((self.path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
             for entry in info["topics_with_message_count"]:
                 meta = entry["topic_metadata"]
+                if not isinstance(meta["name"], str) or not isinstance(meta["type"], str):
+                    return False
                 self._listing[meta["name"]] = (meta["type"], int(entry["message_count"]))
-        except (OSError, KeyError, TypeError, ValueError):
+        except (OSError, KeyError, TypeError, ValueError, AttributeError):
             return False
         return True
 
@@ -147,6 +208,8 @@ class RosbagsReader(LogReader):
     def _raw(self, topics: set[str]) -> Iterator[tuple[Connection, int, bytes]]:
         """(connection, t_ns, raw bytes) in time order, merged over rosbag2 storage files."""
         conns = self._connections(topics)
+        if not conns:  # rosbags reads every connection when given none
+            return
         try:
             if isinstance(self._bag, Reader1):
                 yield from self._bag.messages(conns)
@@ -158,9 +221,13 @@ class RosbagsReader(LogReader):
             ]
             unzip = self._bag.compression_mode == "message"
             for conn, t_ns, data in heapq.merge(*streams, key=lambda m: m[1]):
+                if type(t_ns) is not int:
+                    raise ReaderError(f"{self.path}: message on {conn.topic} has a non-integer timestamp {t_ns!r}")
                 yield conn, t_ns, zstd.decompress(data) if unzip else data
-        except (Reader1Error, Reader2Error) as err:
-            raise ReaderError(f"{self.path}: cannot read messages (rosbags: {brief(err)})") from err
+        except self._corrupt_errors as err:
+            raise ReaderError(
+                f"{self.path}: cannot read messages (rosbags: {type(err).__name__}: {brief(err)})"
+            ) from err
 
     def _typestore(self, conns: list[Connection]) -> Typestore:
         """Types for ``conns`` only: embedded definitions, else the default ROS2 store."""
@@ -189,6 +256,8 @@ class RosbagsReader(LogReader):
         if not isinstance(self._bag, Reader2):
             return {}
         custom = self._bag.storage.metadata.custom  # type: ignore[attr-defined]
+        if not isinstance(custom, dict | None):
+            raise ReaderError(f"{self.path}: custom_data of metadata.yaml is not a mapping: {brief(custom)}")
         return {str(k): str(v) for k, v in (custom or {}).items()}
 
     def close(self) -> None:
