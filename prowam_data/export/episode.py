@@ -202,11 +202,9 @@ def read_episode(reader: LogReader, mapping: Mapping) -> Episode:
     by_key: dict[str, Resampled] = {r.key: r for r in resampled}
     names = {col.feat.key: _value_names(col) for cols in collectors.values() for col in cols}
     values = {k: r.values.astype(np.float32) for k, r in by_key.items() if r.values is not None}
-    action_source = (
-        f"topic {mapping.feature(ACTION).topic}" if mapping.feature(ACTION) and mapping.feature(ACTION).topic else ""
-    )
-    derived = next((f for f in mapping.features if f.derive), None)
-    if derived is not None:
+    action = mapping.feature(ACTION)
+    action_source = f"topic {action.topic}" if action is not None and action.topic else ""
+    if action is not None and action.derive:
         state = values[OBS_STATE]
         values[ACTION] = np.concatenate([state[1:], state[-1:]], axis=0)  # a_t = s_{t+1}; last frame holds
         names[ACTION] = names[OBS_STATE]

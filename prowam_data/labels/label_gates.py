@@ -109,9 +109,8 @@ def resolve_arms(cfg: LabelConfig, table: EpisodeTable) -> list[Arm]:
             f"features: {', '.join(k for k in table.features if not k.startswith('observation.images'))}"
         )
     state_names = table.names(state_key)
-    gripper_dim = (
-        int(np.prod(table.features[cfg.robot.gripper_key]["shape"])) if cfg.robot.gripper_key in (table.features) else 0
-    )
+    gripper = table.features.get(cfg.robot.gripper_key)
+    gripper_dim = int(np.prod(gripper["shape"])) if gripper else 0
     specs = cfg.arms or (ArmSpec(),)
     arms = []
     for i, spec in enumerate(specs):

@@ -7,6 +7,7 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from prowam_cli.main import main
@@ -177,3 +178,25 @@ def test_unsafe_or_unknown_mapping_keys(
     assert rc == 1 and len(err.strip().splitlines()) == 1, err
     assert re.search(match, err) and str(bad) in err
     assert not (tmp_path / "ds").exists()
+
+
+def test_action_derived_as_next_state(
+    write_episode: WriteEpisode, mapping_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    log = write_episode("good")
+    text = mapping_file.read_text()
+    text = text.replace(
+        '[features.action]\ntopic = "/cmd"\nfield = "data[0:3]"', '[features.action]\nderive = "next_state"'
+    )
+    derived = tmp_path / "derived.toml"
+    derived.write_text(text)
+    rc, _, err = run_cli(ingest_args(log, derived, tmp_path / "ds"), capsys)
+    assert rc == 0, err
+    table = LeRobotDataset("local/ds", root=tmp_path / "ds", video_backend="pyav").hf_dataset.with_format(None)
+    state, action = np.array(table["observation.state"]), np.array(table["action"])
+    np.testing.assert_array_equal(action[:-1], state[1:])  # a_t = s_{t+1}
+    np.testing.assert_array_equal(action[-1], state[-1])
+    meta = json.loads((tmp_path / "ds" / PROWAM_META_FILE).read_text())
+    assert meta["ingest"]["episodes"][0]["action_source"].startswith("derived: next observation.state")
