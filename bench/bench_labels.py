@@ -73,7 +73,7 @@ def sample_episodes() -> list[tuple[np.ndarray, np.ndarray, str]]:
     return out
 
 
-def build_dataset(root: Path, episodes: int) -> int:
+def build_dataset(root: Path, episodes: int, base: list[tuple[np.ndarray, np.ndarray, str]]) -> int:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
@@ -81,7 +81,6 @@ def build_dataset(root: Path, episodes: int) -> int:
         "observation.gripper": {"dtype": "float32", "shape": (1,), "names": ["width"]},
     }
     ds = LeRobotDataset.create("bench/labels", fps=FPS, root=root, features=features, use_videos=False)
-    base = sample_episodes()
     rng = np.random.default_rng(0)
     frames = 0
     for k in range(episodes):
@@ -103,7 +102,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="prowam-bench-labels-") as tmp:
         root = Path(tmp) / "ds"
         t = time.perf_counter()
-        frames = build_dataset(root, args.episodes)
+        base = sample_episodes()
+        frames = build_dataset(root, args.episodes, base)
         print(f"dataset: {args.episodes} episodes, {frames} frames (built in {time.perf_counter() - t:.1f} s)")
         cfg = load_label_config(REPO / "sample_data" / "labels.toml")
         t = time.perf_counter()
@@ -120,7 +120,7 @@ def main() -> int:
         print(f"label-prefix: {frames} frames in {dt:.2f} s = {frames / dt:,.0f} frames/s")
         # the FK part alone, on the dataset's own configurations
         robot = load_robot("panda")
-        states = np.concatenate([s for s, _, _ in sample_episodes()] * max(1, args.episodes // 10))
+        states = np.concatenate([s for s, _, _ in base] * max(1, args.episodes // len(base)))
         qs = robot.q_from_state(states.astype(np.float64), robot.q_index(JOINTS))
         t = time.perf_counter()
         ours = ee_positions(robot, qs)

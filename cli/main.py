@@ -42,7 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder prints its configuration otherwise
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # prowam never downloads at run time
     args = build_parser().parse_args(argv)
     level = logging.WARNING - 10 * args.verbose

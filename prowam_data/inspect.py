@@ -6,8 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from prowam_data.constants import DEFAULT_REPO_PREFIX
-from prowam_data.meta import read_prowam_meta
+from prowam_data.meta import read_prowam_meta, repo_id_of
 from prowam_data.readers import open_log
 
 
@@ -52,7 +51,7 @@ def dataset_summary(path: Path) -> dict[str, Any]:
 
     info = json.loads((path / "meta" / "info.json").read_text())
     prowam = read_prowam_meta(path)
-    repo_id = prowam.get("repo_id") or f"{DEFAULT_REPO_PREFIX}/{path.name}"
+    repo_id = repo_id_of(path)
     meta = LeRobotDatasetMetadata(repo_id, root=path)
     episodes = meta.episodes
     lengths = [int(n) for n in episodes["length"]] if episodes is not None else []

@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from prowam_data.constants import PROWAM_META_FILE
+from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE
 
 
 class MetaError(ValueError):
@@ -19,6 +19,11 @@ def write_json_atomic(path: Path, data: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)
+
+
+def repo_id_of(dataset: Path) -> str:
+    """The repo id prowam recorded for a dataset, else ``local/<folder name>``."""
+    return read_prowam_meta(dataset).get("repo_id") or f"{DEFAULT_REPO_PREFIX}/{Path(dataset).name}"
 
 
 def read_prowam_meta(dataset: Path) -> dict[str, Any]:

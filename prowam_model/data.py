@@ -49,14 +49,12 @@ def _column(table: object, key: str) -> np.ndarray:
 
 def load_episodes(root: Path, image_key: str | None, image_size: tuple[int, int]) -> list[EpisodeData]:
     """Every episode of ``root`` with its frames decoded once (one pass per video)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.datasets.video_utils import decode_video_frames
 
-    from prowam_data.labels.dataset_io import repo_id_of, require_dataset
+    from prowam_data.labels.dataset_io import open_dataset
 
     root = Path(root)
-    require_dataset(root)
-    ds = LeRobotDataset(repo_id_of(root), root=root, video_backend="pyav")
+    ds = open_dataset(root)
     features = ds.meta.features
     missing = [k for k in (PREFIX_TARGET, PREFIX_MASK, PROGRESS_TIME, ACTION) if k not in features]
     if missing:

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE
+from prowam_data.constants import PROWAM_META_FILE
 from prowam_data.fsutil import replace_dir
-from prowam_data.meta import read_prowam_meta, write_json_atomic
+from prowam_data.meta import read_prowam_meta, repo_id_of, write_json_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -52,10 +52,6 @@ class EpisodeTable:
             names = next(iter(names.values()), None)
         shape = self.features[key]["shape"]
         return list(names) if names else [f"{key}_{i}" for i in range(int(np.prod(shape)))]
-
-
-def repo_id_of(root: Path) -> str:
-    return read_prowam_meta(root).get("repo_id") or f"{DEFAULT_REPO_PREFIX}/{root.name}"
 
 
 def require_dataset(root: Path) -> None:

@@ -54,7 +54,7 @@ class EpisodeLabels:
         return int(self.anchor_gripper.sum() + self.anchor_motion.sum())
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """[start, stop) of every run of True."""
     padded = np.concatenate([[False], mask.astype(bool), [False]])
     edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
@@ -92,7 +92,7 @@ def gripper_events(signal: np.ndarray | None, cfg: GateConfig) -> GripperEvents:
         high[t] = state
     closed = high if cfg.gripper_closed == "high" else ~high
     # flicker: a state held for fewer than gripper_min_hold_frames reverts to the one before
-    runs = _runs(closed) + _runs(~closed)
+    runs = true_runs(closed) + true_runs(~closed)
     runs.sort()
     for start, stop in runs:
         if start > 0 and stop - start < cfg.gripper_min_hold_frames and stop < n:
@@ -119,7 +119,7 @@ def motion_anchor(speed: np.ndarray, cfg: GateConfig) -> np.ndarray:
     smooth = np.convolve(np.where(np.isinf(v), 0.0, v), np.ones(k) / k, mode="same")
     smooth[np.isinf(v)] = np.inf
     w = cfg.motion_window_frames
-    for start, stop in _runs(smooth < cfg.motion_stop_speed_mps):
+    for start, stop in true_runs(smooth < cfg.motion_stop_speed_mps):
         before = smooth[max(0, start - w) : start]
         after = smooth[stop : stop + w]
         moved_before = before.size and np.max(before[np.isfinite(before)], initial=0.0) > cfg.motion_move_speed_mps
@@ -142,11 +142,11 @@ def refine(c: np.ndarray, max_gap: int, min_segment: int) -> np.ndarray:
     """Merge gaps of at most ``max_gap`` frames between regions, then drop regions shorter
     than ``min_segment`` frames."""
     out = c.copy()
-    runs = _runs(out)
+    runs = true_runs(out)
     for (_, stop), (start, _) in zip(runs, runs[1:], strict=False):
         if start - stop <= max_gap:
             out[stop:start] = True
-    for start, stop in _runs(out):
+    for start, stop in true_runs(out):
         if stop - start < min_segment:
             out[start:stop] = False
     return out

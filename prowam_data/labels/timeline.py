@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prowam_data.labels.gates import EpisodeLabels, _runs
+from prowam_data.labels.gates import EpisodeLabels, true_runs
 
 
 def plot_timeline(
@@ -64,7 +64,7 @@ def plot_timeline(
     ax_c.set_ylabel("labels")
     ax_c.set_xlabel("time (s)")
     ax_c.legend(loc="upper right", fontsize=7)
-    for start, stop in _runs(~labels.valid):
+    for start, stop in true_runs(~labels.valid):
         for ax in axes:
             ax.axvspan(start / fps, stop / fps, color="grey", alpha=0.3, lw=0)
     if labels.invalid_reason:

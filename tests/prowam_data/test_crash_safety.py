@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_helpers import load
 from synthetic_logs import MAPPING, TYPES, episode_messages
 
 from prowam_data.export.ingest import work_dir_for
@@ -47,9 +48,7 @@ def kill_at(args: list[str], delay_s: float) -> int:
 
 
 def frames_of(root: Path) -> dict[str, np.ndarray]:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
+    ds = load(root)
     table = ds.hf_dataset.with_format(None)
     out = {c: np.array(table[c]) for c in table.column_names if c in COLUMNS or c.startswith("prowam.")}
     out["_episodes"] = np.array([ds.num_episodes])

@@ -12,18 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_helpers import load
 
 from prowam_cli.main import main
 from prowam_data.export.ingest import work_dir_for
 
 WriteEpisode = Callable[..., Path]  # the write_episode fixture of conftest.py
 COLUMNS = ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")
-
-
-def load(root: Path):  # noqa: ANN201 - LeRobotDataset
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
 
 
 def assert_same_dataset(a: Path, b: Path) -> None:

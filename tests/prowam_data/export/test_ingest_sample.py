@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from lerobot_helpers import load
 
 from prowam_cli.main import main
 from prowam_data.constants import PROWAM_META_FILE
@@ -22,12 +23,6 @@ SAMPLE = REPO / "sample_data"
 MAPPING = SAMPLE / "mapping.toml"
 GT = json.loads((SAMPLE / "ground_truth.json").read_text())
 FPS = 15
-
-
-def load(root: Path):  # noqa: ANN201 - LeRobotDataset
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
 
 
 @pytest.fixture

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_helpers import column, load
 
 from prowam_cli.main import main
 from prowam_data.constants import GATE_FEATURES, PREFIX_FEATURES, PROWAM_META_FILE
@@ -18,18 +19,6 @@ LABELS = SAMPLE / "labels.toml"
 GT = json.loads((SAMPLE / "ground_truth.json").read_text())
 FPS = 15
 D_PRE = 20
-
-
-def load(root: Path):  # noqa: ANN201 - LeRobotDataset
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
-
-
-def column(table, key: str) -> np.ndarray:  # noqa: ANN001 - datasets.Dataset
-    """A feature column as (N, D) (LeRobot stores one-value features as scalars)."""
-    values = np.array(table[key], dtype=np.float64)
-    return values.reshape(len(values), -1)
 
 
 def tree_digest(root: Path) -> dict[str, str]:
