@@ -7,6 +7,10 @@ pinhole renderer draws a 128x128 RGB camera stream. Every episode is written wit
 messages as a ROS1 bag, a ROS2 sqlite3 bag and a standalone ROS2 MCAP file, plus a
 ``ground_truth.json`` describing the scene, the gripper events and the task stages.
 
+The world (robot, scene distribution, planner pieces, camera and renderer) lives in
+:mod:`prowam_env.world`, shared with the gymnasium environment ``prowam/PickPlace-v0``; this
+script adds the episode timeline, the ROS messages and the ground truth.
+
 Usage::
 
     python sample_data/generate.py [--out sample_data] [--episodes 10] [--seed 0]
@@ -26,67 +30,63 @@ import cv2
 import numpy as np
 import pinocchio as pin
 
-from prowam_data.kinematics import ROBOTS, load_robot
 from prowam_data.logwriter import LogMessage, f64_array, header, write_log
+from prowam_env.world import (
+    ARM_JOINTS,
+    CAMERA_FRAME_ID,
+    CUBE_SIZE,
+    DT,
+    EE_FRAME,
+    FINGER_JOINTS,
+    FPS,
+    GRIPPER_CLOSE_CMD,
+    GRIPPER_MAX_WIDTH,
+    GRIPPER_OPEN_CMD,
+    GRIPPER_PERIOD_NS,
+    JOINT_NAMES,
+    PALETTE,
+    PLATE_HEIGHT,
+    PLATE_RADIUS,
+    ROBOT_NAME,
+    TICK_NS,
+    URDF_RELPATH,
+    Camera,
+    Scene,
+    Waypoint,
+    draw_episode,
+    fk_tcp,
+    gripper_step,
+    load_panda,
+    make_camera,
+    plan_waypoints,
+    render,
+    solve_ik,
+    tcp_path,
+)
+from prowam_env.world import round_floats as _r
+
+__all__ = [  # the world names tests and tools use through this script, plus its own
+    "CUBE_SIZE",
+    "TICK_NS",
+    "Episode",
+    "Waypoint",
+    "generate",
+    "load_panda",
+    "main",
+    "plan_episode",
+    "simulate",
+    "tcp_path",
+]
 
 # ---------------------------------------------------------------------------------------------
 # Constants
 # ---------------------------------------------------------------------------------------------
 
-ROBOT_NAME = "panda"
-URDF_RELPATH = ROBOTS[ROBOT_NAME].urdf  # inside example-robot-data/robots
-EE_FRAME = "panda_hand_tcp"
-ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
-FINGER_JOINTS = ["panda_finger_joint1", "panda_finger_joint2"]
-JOINT_NAMES = ARM_JOINTS + FINGER_JOINTS
-Q_READY = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
-
 EPOCH_BASE_NS = 1_700_000_000 * 10**9
 EPISODE_SPACING_NS = 3600 * 10**9  # one hour between episode starts
-TICK_NS = 10_000_000  # 100 Hz control / joint-state clock
-GRIPPER_PERIOD_NS = 100_000_000  # 10 Hz
-CAMERA_RATE_HZ = 15
+CAMERA_RATE_HZ = FPS
 INSTRUCTION_PERIOD_NS = 1_000_000_000  # 1 Hz re-publication
-DT = TICK_NS * 1e-9
-
-CUBE_SIZE = 0.05
-PLATE_RADIUS = 0.07
-PLATE_HEIGHT = 0.012
-GRIPPER_OPEN_CMD = 0.08
-GRIPPER_CLOSE_CMD = 0.0
-GRIPPER_MAX_WIDTH = 0.08
-GRIPPER_SPEED = 0.1  # width change, m/s
-HOVER_HEIGHT = 0.15  # TCP height above the grasp/place height for pre-grasp and lift
-
-IMAGE_SIZE = 128
-SUPERSAMPLE = 4
 JPEG_QUALITY = 90
-
-RGB = tuple[int, int, int]
-
-# Colour palette (RGB). The name in the instruction is the rendered colour.
-PALETTE: dict[str, RGB] = {
-    "red": (210, 35, 35),
-    "green": (40, 160, 55),
-    "blue": (35, 75, 215),
-    "yellow": (240, 205, 30),
-}
-PALETTE_NAMES = sorted(PALETTE)
-
-TABLE_RGB = (168, 142, 112)
-WALL_TOP_RGB = (205, 212, 222)
-WALL_BOTTOM_RGB = (170, 178, 192)
-LINK_RGB = (236, 236, 240)
-OUTLINE_RGB = (70, 70, 78)
-JOINT_RGB = (60, 60, 66)
-HAND_RGB = (85, 85, 92)
-FINGER_RGB = (35, 35, 38)
-LIGHT_DIR = np.array([0.35, -0.45, 1.0]) / np.linalg.norm([0.35, -0.45, 1.0])
-
-# Fixed camera: in front of the robot and to its right, looking back at the workspace.
-CAMERA_POSITION = np.array([0.98, -0.86, 0.72])
-CAMERA_LOOK_AT = np.array([0.32, 0.03, 0.26])
-CAMERA_FX = 128.0
 
 TOPICS: list[tuple[str, str]] = [
     ("/joint_states", "sensor_msgs/msg/JointState"),
@@ -102,61 +102,6 @@ TOPIC_RATES_HZ = {
     "/camera/color/image_raw/compressed": CAMERA_RATE_HZ,
     "/instruction": 1,
 }
-CAMERA_FRAME_ID = "camera_color_optical_frame"
-
-
-# ---------------------------------------------------------------------------------------------
-# Robot model
-# ---------------------------------------------------------------------------------------------
-
-
-def load_panda() -> tuple[pin.Model, pin.Data]:
-    """Load the Panda URDF from example-robot-data, through prowam's robot registry."""
-    model = load_robot(ROBOT_NAME).model
-    assert [model.names[i] for i in range(1, model.njoints)] == JOINT_NAMES, list(model.names)
-    return model, model.createData()
-
-
-def fk_tcp(model: pin.Model, data: pin.Data, q: np.ndarray) -> pin.SE3:
-    """Forward kinematics of the TCP frame."""
-    fid = model.getFrameId(EE_FRAME)
-    pin.framesForwardKinematics(model, data, q)
-    return data.oMf[fid].copy()
-
-
-def solve_ik(
-    model: pin.Model,
-    data: pin.Data,
-    oMdes: pin.SE3,
-    q_init: np.ndarray,
-    q_ref: np.ndarray,
-    eps: float = 1e-10,
-    max_iter: int = 100,
-    damp: float = 1e-6,
-    k_null: float = 0.004,
-) -> np.ndarray:
-    """CLIK on the 7 arm joints (damped least squares + posture task in the null space)."""
-    fid = model.getFrameId(EE_FRAME)
-    q = q_init.copy()
-    lower, upper = model.lowerPositionLimit[:7], model.upperPositionLimit[:7]
-    for it in range(max_iter):
-        # Error between the current and the desired TCP placement, in the local frame
-        pin.framesForwardKinematics(model, data, q)
-        iMd = data.oMf[fid].actInv(oMdes)
-        err = pin.log(iMd).vector
-        if it > 0 and np.linalg.norm(err) < eps:
-            break
-        # Task Jacobian of the log error, restricted to the arm joints
-        J = pin.computeFrameJacobian(model, data, q, fid)
-        J = -pin.Jlog6(iMd.inverse()) @ J
-        Ja = J[:, :7]
-        # Damped pseudo-inverse step; the first step also pulls towards the reference posture
-        Jpinv = Ja.T @ np.linalg.inv(Ja @ Ja.T + damp * np.eye(6))
-        v = -Jpinv @ err
-        if it == 0:
-            v += (np.eye(7) - Jpinv @ Ja) @ (k_null * (q_ref - q[:7]))
-        q[:7] = np.clip(q[:7] + v, lower, upper)
-    return q
 
 
 # ---------------------------------------------------------------------------------------------
@@ -165,22 +110,10 @@ def solve_ik(
 
 
 @dataclass
-class Waypoint:
-    name: str
-    tick: int  # index of the 100 Hz sample at which this pose is reached
-    oMtcp: pin.SE3
-
-
-@dataclass
 class Episode:
     index: int
     name: str
-    cube_color: str
-    plate_color: str
-    cube_xy: np.ndarray
-    cube_yaw: float
-    plate_xy: np.ndarray
-    q_start: np.ndarray
+    scene: Scene
     waypoints: list[Waypoint]
     stages: list[tuple[str, int, int]]  # (stage, start tick, end tick)
     close_tick: int
@@ -197,74 +130,17 @@ class Episode:
 
     @property
     def instruction(self) -> str:
-        return f"pick up the {self.cube_color} cube and place it on the {self.plate_color} plate"
+        return self.scene.instruction
 
     @property
     def duration_ns(self) -> int:
         return self.n_ticks * TICK_NS
 
 
-def topdown(p: np.ndarray, yaw: float) -> pin.SE3:
-    """TCP placement with the gripper pointing down (z towards -z world), rotated by yaw."""
-    R_down = np.diag([1.0, -1.0, -1.0])
-    return pin.SE3(pin.rpy.rpyToMatrix(0.0, 0.0, yaw) @ R_down, np.asarray(p, dtype=float))
-
-
-def ticks(duration_s: float, scale: float = 1.0, minimum_s: float = 0.2) -> int:
-    """Round a duration to a multiple of 0.1 s (so gripper events fall on 10 Hz ticks)."""
-    tenths = max(round(duration_s * scale * 10.0), round(minimum_s * 10.0))
-    return int(tenths) * (GRIPPER_PERIOD_NS // TICK_NS)
-
-
 def plan_episode(model: pin.Model, data: pin.Data, index: int, seed: int, duration_scale: float = 1.0) -> Episode:
     """Draw the scene and build the TCP waypoint schedule of one episode."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, index, 0]))
-    # Scene: colour pair (all ordered pairs, shuffled once per seed), positions, yaws
-    pairs = [(c, p) for c in PALETTE_NAMES for p in PALETTE_NAMES if c != p]
-    order = np.random.default_rng(np.random.SeedSequence([seed])).permutation(len(pairs))
-    cube_color, plate_color = pairs[int(order[index % len(pairs)])]
-    while True:
-        cube_xy = np.array([rng.uniform(0.35, 0.6), rng.uniform(-0.25, 0.25)])
-        plate_xy = np.array([rng.uniform(0.35, 0.6), rng.uniform(-0.25, 0.25)])
-        if np.linalg.norm(cube_xy - plate_xy) >= 0.18:
-            break
-    cube_yaw = float(rng.uniform(-np.pi / 4, np.pi / 4))
-    plate_yaw = float(rng.uniform(-np.pi / 6, np.pi / 6))
-    q_start = Q_READY + rng.uniform(-0.1, 0.1, 7)
-    speed = float(rng.uniform(0.22, 0.38))  # mean Cartesian speed of the transit moves, m/s
-
-    # Key TCP poses: start, pre-grasp, grasp, lift, above plate, place, retreat
-    q9 = np.concatenate([q_start, [0.04, 0.04]])
-    oM_start = fk_tcp(model, data, q9)
-    z_grasp = CUBE_SIZE / 2
-    z_place = PLATE_HEIGHT + CUBE_SIZE / 2
-    p_pre = np.array([*cube_xy, z_grasp + HOVER_HEIGHT])
-    p_grasp = np.array([*cube_xy, z_grasp])
-    p_above = np.array([*plate_xy, z_place + HOVER_HEIGHT])
-    p_place = np.array([*plate_xy, z_place])
-    d_reach = float(np.linalg.norm(p_pre - oM_start.translation))
-    d_transport = float(np.linalg.norm(p_above - p_pre))
-
-    # Segment durations (ticks); hold segments are not scaled so the gripper can act
-    s = duration_scale
-    segments: list[tuple[str, int, pin.SE3]] = [
-        ("settle", ticks(0.2, s), oM_start),
-        ("pre_grasp", ticks(max(1.2, d_reach / speed), s), topdown(p_pre, cube_yaw)),
-        ("hover", ticks(rng.uniform(0.2, 0.8), s), topdown(p_pre, cube_yaw)),
-        ("grasp", ticks(rng.uniform(0.6, 0.8), s), topdown(p_grasp, cube_yaw)),
-        ("closed", ticks(0.5), topdown(p_grasp, cube_yaw)),
-        ("lift", ticks(rng.uniform(0.6, 0.8), s), topdown(p_pre, cube_yaw)),
-        ("above_plate", ticks(max(1.0, d_transport / speed), s), topdown(p_above, plate_yaw)),
-        ("place", ticks(rng.uniform(0.6, 0.8), s), topdown(p_place, plate_yaw)),
-        ("released", ticks(0.4), topdown(p_place, plate_yaw)),
-        ("retreat", ticks(rng.uniform(0.6, 0.8), s), topdown(p_above, plate_yaw)),
-        ("end", ticks(0.2, s), topdown(p_above, plate_yaw)),
-    ]
-    waypoints = [Waypoint("start", 0, oM_start)]
-    tick = 0
-    for name, n, oM in segments:
-        tick += n
-        waypoints.append(Waypoint(name, tick, oM))
+    scene, timing = draw_episode(seed, index)
+    waypoints = plan_waypoints(model, data, scene, timing, duration_scale)
     wp = {w.name: w.tick for w in waypoints}
     close_tick, open_tick, n_ticks = wp["grasp"], wp["place"], wp["end"]
     stages = [
@@ -277,12 +153,7 @@ def plan_episode(model: pin.Model, data: pin.Data, index: int, seed: int, durati
     return Episode(
         index=index,
         name=f"episode_{index:03d}",
-        cube_color=cube_color,
-        plate_color=plate_color,
-        cube_xy=cube_xy,
-        cube_yaw=cube_yaw,
-        plate_xy=plate_xy,
-        q_start=q_start,
+        scene=scene,
         waypoints=waypoints,
         stages=stages,
         close_tick=close_tick,
@@ -292,46 +163,25 @@ def plan_episode(model: pin.Model, data: pin.Data, index: int, seed: int, durati
     )
 
 
-def min_jerk(tau: float) -> float:
-    """Minimum-jerk time scaling s(tau), tau in [0, 1]."""
-    tau = min(max(tau, 0.0), 1.0)
-    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
-
-
-def tcp_path(waypoints: Sequence[Waypoint], tick: float) -> pin.SE3:
-    """Desired TCP placement at a (fractional) tick: min-jerk between consecutive waypoints."""
-    for w0, w1 in zip(waypoints[:-1], waypoints[1:], strict=True):
-        if tick <= w1.tick or w1 is waypoints[-1]:
-            span = max(w1.tick - w0.tick, 1)
-            sv = min_jerk((tick - w0.tick) / span)
-            p = w0.oMtcp.translation + sv * (w1.oMtcp.translation - w0.oMtcp.translation)
-            dR = pin.log3(w0.oMtcp.rotation.T @ w1.oMtcp.rotation)
-            return pin.SE3(w0.oMtcp.rotation @ pin.exp3(sv * dR), p)
-    return waypoints[-1].oMtcp.copy()
-
-
 def simulate(model: pin.Model, data: pin.Data, ep: Episode) -> None:
     """IK along the TCP path, gripper dynamics, cube attachment; checks FK < 1 mm."""
     n = ep.n_ticks + 1
     q = np.zeros((n, 9))
-    q_arm = np.concatenate([ep.q_start, [0.0, 0.0]])
+    q_arm = np.concatenate([ep.scene.q_start, [0.0, 0.0]])
     width = GRIPPER_MAX_WIDTH
     fid = model.getFrameId(EE_FRAME)
     max_err = 0.0
     for k in range(n):
         # Gripper: the width moves at finite speed towards the last command, blocked by the cube
         if k > 0:
-            cmd = GRIPPER_CLOSE_CMD if ep.close_tick <= k - 1 < ep.open_tick else GRIPPER_OPEN_CMD
-            target = min(max(cmd, 0.0), GRIPPER_MAX_WIDTH)
-            if ep.close_tick <= k - 1 < ep.open_tick:
-                target = max(target, CUBE_SIZE)
-            step = GRIPPER_SPEED * DT
-            width = width + float(np.clip(target - width, -step, step))
+            closing = ep.close_tick <= k - 1 < ep.open_tick
+            cmd = GRIPPER_CLOSE_CMD if closing else GRIPPER_OPEN_CMD
+            width = gripper_step(width, cmd, DT, min_width=CUBE_SIZE if closing else 0.0)
             if abs(width - CUBE_SIZE) < 1e-9 and ep.attach_tick < 0 and k - 1 >= ep.close_tick:
                 ep.attach_tick = k
         # Arm: CLIK warm-started from the previous solution
         oMdes = tcp_path(ep.waypoints, k)
-        q_arm = solve_ik(model, data, oMdes, q_arm, ep.q_start)
+        q_arm = solve_ik(model, data, oMdes, q_arm, ep.scene.q_start)
         q_arm[7:] = width / 2
         q[k] = q_arm
         # Check: FK of the logged joints reproduces the TCP path
@@ -352,16 +202,12 @@ def simulate(model: pin.Model, data: pin.Data, ep: Episode) -> None:
     ep.q = q
     ep.fk_max_err = max_err
     # Cube: rigidly attached to the TCP between contact and the open command
-    oMcube0 = cube_pose_initial(ep)
+    oMcube0 = ep.scene.cube_pose()
     ep.tcp_M_cube = fk_tcp(model, data, q[ep.attach_tick]).actInv(oMcube0)
     ep.cube_final = (fk_tcp(model, data, q[ep.open_tick]) * ep.tcp_M_cube).translation.copy()
     ep.cube_final[2] = PLATE_HEIGHT + CUBE_SIZE / 2
-    if np.linalg.norm(ep.cube_final[:2] - ep.plate_xy) > 0.01:
+    if np.linalg.norm(ep.cube_final[:2] - ep.scene.plate_xy) > 0.01:
         raise RuntimeError(f"{ep.name}: cube not placed on the plate")
-
-
-def cube_pose_initial(ep: Episode) -> pin.SE3:
-    return pin.SE3(pin.rpy.rpyToMatrix(0.0, 0.0, ep.cube_yaw), np.array([*ep.cube_xy, CUBE_SIZE / 2]))
 
 
 def state_at(model: pin.Model, data: pin.Data, ep: Episode, t_rel_ns: int) -> tuple:
@@ -372,7 +218,7 @@ def state_at(model: pin.Model, data: pin.Data, ep: Episode, t_rel_ns: int) -> tu
     a = x - k0
     q = (1.0 - a) * ep.q[k0] + a * ep.q[k1]
     if x < ep.attach_tick:
-        oMcube = cube_pose_initial(ep)
+        oMcube = ep.scene.cube_pose()
     elif x < ep.open_tick:
         oMcube = fk_tcp(model, data, q) * ep.tcp_M_cube
     else:
@@ -382,220 +228,8 @@ def state_at(model: pin.Model, data: pin.Data, ep: Episode, t_rel_ns: int) -> tu
 
 
 # ---------------------------------------------------------------------------------------------
-# Rendering
+# Image encoding (the renderer is prowam_env.world.render)
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Camera:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    oMc: pin.SE3  # world <- camera (OpenCV optical frame: x right, y down, z forward)
-
-    @staticmethod
-    def look_at(position: np.ndarray, target: np.ndarray, size: int, fx: float) -> Camera:
-        forward = (target - position) / np.linalg.norm(target - position)
-        right = np.cross(forward, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(forward, right)
-        R = np.column_stack([right, down, forward])
-        c = (size - 1) / 2.0
-        return Camera(size, size, fx, fx, c, c, pin.SE3(R, position.astype(float)))
-
-    def to_cam(self, p_world: np.ndarray) -> np.ndarray:
-        pw = np.atleast_2d(p_world)
-        return (pw - self.oMc.translation) @ self.oMc.rotation
-
-    def project(self, p_world: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel coordinates (scaled for supersampling) and depth of world points."""
-        pc = self.to_cam(p_world)
-        z = pc[:, 2]
-        if np.any(z < 0.05):
-            raise ValueError("point behind the camera")
-        u = (self.fx * pc[:, 0] / z + self.cx + 0.5) * scale - 0.5
-        v = (self.fy * pc[:, 1] / z + self.cy + 0.5) * scale - 0.5
-        return np.column_stack([u, v]), z
-
-    def to_json(self) -> dict[str, Any]:
-        T = self.oMc.homogeneous
-        return {
-            "model": "pinhole",
-            "width": self.width,
-            "height": self.height,
-            "fx": self.fx,
-            "fy": self.fy,
-            "cx": self.cx,
-            "cy": self.cy,
-            "distortion": [0.0, 0.0, 0.0, 0.0, 0.0],
-            "frame_id": CAMERA_FRAME_ID,
-            "convention": "OpenCV optical frame (x right, y down, z forward); T_world_camera",
-            "position": _r(self.oMc.translation),
-            "look_at": _r(CAMERA_LOOK_AT),
-            "T_world_camera": [_r(row) for row in T],
-        }
-
-
-def make_camera() -> Camera:
-    return Camera.look_at(CAMERA_POSITION, CAMERA_LOOK_AT, IMAGE_SIZE, CAMERA_FX)
-
-
-def _scale(rgb: RGB, f: float) -> RGB:
-    r, g, b = (int(round(min(255.0, c * f))) for c in rgb)
-    return r, g, b
-
-
-def _shade(rgb: RGB, normal: np.ndarray) -> RGB:
-    """Lambert-like shading of a face with a fixed light direction."""
-    return _scale(rgb, 0.55 + 0.45 * max(0.0, float(normal @ LIGHT_DIR)))
-
-
-class Canvas:
-    """Painter's-algorithm renderer on a supersampled RGB buffer."""
-
-    def __init__(self, cam: Camera) -> None:
-        self.cam = cam
-        self.ss = SUPERSAMPLE
-        self.fx = cam.fx * self.ss
-        h, w = cam.height * self.ss, cam.width * self.ss
-        # Wall: smooth vertical gradient
-        a = np.linspace(0.0, 1.0, h)[:, None, None]
-        top, bottom = np.array(WALL_TOP_RGB, float), np.array(WALL_BOTTOM_RGB, float)
-        self.img = np.ascontiguousarray(np.broadcast_to((1 - a) * top + a * bottom, (h, w, 3)).round().astype(np.uint8))
-        self.items: list[tuple[float, int, str, Any]] = []
-
-    def _px(self, pts: np.ndarray) -> np.ndarray:
-        return np.round(pts).astype(np.int32)
-
-    def polygon_now(self, pts_world: np.ndarray, rgb: RGB) -> None:
-        uv, _ = self.cam.project(pts_world, self.ss)
-        cv2.fillPoly(self.img, [self._px(uv)], rgb, lineType=cv2.LINE_AA)
-
-    def polygon(self, pts_world: np.ndarray, rgb: RGB, bias: float = 0.0) -> None:
-        uv, z = self.cam.project(pts_world, self.ss)
-        self.items.append((float(z.mean()) + bias, len(self.items), "poly", (uv, rgb)))
-
-    def segment(
-        self,
-        p0: np.ndarray,
-        p1: np.ndarray,
-        radius: float,
-        rgb: RGB,
-        outline: bool = True,
-    ) -> None:
-        uv, z = self.cam.project(np.array([p0, p1]), self.ss)
-        thick = max(1, int(round(2.0 * radius * self.fx / float(z.mean()))))
-        self.items.append((float(z.mean()), len(self.items), "seg", (uv, thick, rgb, outline)))
-
-    def ball(self, p: np.ndarray, radius: float, rgb: RGB) -> None:
-        uv, z = self.cam.project(np.array([p]), self.ss)
-        r = max(1, int(round(radius * self.fx / float(z[0]))))
-        self.items.append((float(z[0]) - radius, len(self.items), "ball", (uv[0], r, rgb)))
-
-    def flush(self) -> np.ndarray:
-        # Painter's order: far to near; ties keep insertion order
-        for _, _, kind, args in sorted(self.items, key=lambda it: (-it[0], it[1])):
-            if kind == "poly":
-                uv, rgb = args
-                cv2.fillPoly(self.img, [self._px(uv)], rgb, lineType=cv2.LINE_AA)
-            elif kind == "seg":
-                uv, thick, rgb, outline = args
-                a, b = tuple(self._px(uv[0])), tuple(self._px(uv[1]))
-                if outline:
-                    cv2.line(self.img, a, b, OUTLINE_RGB, thick + 2 * self.ss, cv2.LINE_AA)
-                cv2.line(self.img, a, b, rgb, thick, cv2.LINE_AA)
-            else:
-                c, r, rgb = args
-                cv2.circle(self.img, tuple(self._px(c)), r, rgb, -1, cv2.LINE_AA)
-        self.items.clear()
-        return cv2.resize(self.img, (self.cam.width, self.cam.height), interpolation=cv2.INTER_AREA)
-
-
-def box_corners(oM: pin.SE3, size: float) -> np.ndarray:
-    h = size / 2
-    local = np.array([[x, y, z] for z in (-h, h) for y in (-h, h) for x in (-h, h)])
-    return local @ oM.rotation.T + oM.translation
-
-
-def render(model: pin.Model, data: pin.Data, cam: Camera, ep: Episode, q: np.ndarray, oMcube: pin.SE3) -> np.ndarray:
-    """Render one RGB frame (uint8, HxWx3)."""
-    cv = Canvas(cam)
-    # Table top and its front/side faces
-    x0, x1, y0, y1, th = -0.45, 0.95, -0.65, 0.65, 0.04
-    top = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], float)
-    cv.polygon_now(top, TABLE_RGB)
-    front = np.array([[x1, y0, 0], [x1, y1, 0], [x1, y1, -th], [x1, y0, -th]], float)
-    side = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y0, -th], [x0, y0, -th]], float)
-    cv.polygon_now(front, _scale(TABLE_RGB, 0.7))
-    cv.polygon_now(side, _scale(TABLE_RGB, 0.55))
-    # Plate: darker rim (cylinder side) then the top ellipse, in the plate colour
-    ang = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
-    circ = np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)]) * PLATE_RADIUS
-    circ[:, :2] += ep.plate_xy
-    plate_rgb = PALETTE[ep.plate_color]
-    cv.polygon_now(circ + [0, 0, 0.0005], _scale(plate_rgb, 0.6))
-    cv.polygon_now(circ + [0, 0, PLATE_HEIGHT], plate_rgb)
-    rim = circ * [0.8, 0.8, 1] + [*(0.2 * ep.plate_xy), PLATE_HEIGHT + 0.0005]
-    cv.polygon_now(rim, _scale(plate_rgb, 0.88))
-    # Cube shadow on the table (when lifted) for depth perception
-    corners = box_corners(oMcube, CUBE_SIZE)
-    on_plate = np.linalg.norm(oMcube.translation[:2] - ep.plate_xy) < PLATE_RADIUS
-    support = PLATE_HEIGHT if on_plate else 0.0
-    if oMcube.translation[2] > support + CUBE_SIZE / 2 + 0.003:
-        foot = corners[:4].copy()
-        foot[:, 2] = support + 0.0008
-        foot = foot[[0, 1, 3, 2]]
-        shadow_base = plate_rgb if on_plate else TABLE_RGB
-        cv.polygon_now(foot, _scale(shadow_base, 0.65))
-    # Cube: visible faces, shaded in the cube colour
-    cube_rgb = PALETTE[ep.cube_color]
-    faces = [[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4], [1, 3, 7, 5]]
-    cam_pos = cam.oMc.translation
-    for f in faces:
-        pts = corners[f]
-        centre = pts.mean(axis=0)
-        normal = centre - oMcube.translation
-        normal /= np.linalg.norm(normal)
-        if normal @ (cam_pos - centre) > 0:
-            cv.polygon(pts, _shade(cube_rgb, normal))
-    # Arm: thick segments between joint frames (oMi), hand bar and the two fingers
-    pin.forwardKinematics(model, data, q)
-    pin.updateFramePlacements(model, data)
-    o = [data.oMi[i].translation.copy() for i in range(model.njoints)]
-    oMhand = data.oMf[model.getFrameId("panda_hand")]
-    chain = [
-        (np.zeros(3), o[1], 0.065),
-        (o[1], o[3], 0.05),
-        (o[3], o[4], 0.048),
-        (o[4], o[5], 0.045),
-        (o[5], o[7], 0.042),
-        (o[7], oMhand.translation, 0.036),
-    ]
-    cv.segment(np.array([0, 0, 0.0]), np.array([0, 0, 0.05]), 0.09, JOINT_RGB, outline=False)
-    for p0, p1, r in chain:
-        cv.segment(p0, p1, r, LINK_RGB)
-    for i in (1, 4, 5, 7):
-        cv.ball(o[i], 0.05, JOINT_RGB)
-    cv.segment(
-        oMhand * np.array([0, 0.09, 0.035]),
-        oMhand * np.array([0, -0.09, 0.035]),
-        0.026,
-        HAND_RGB,
-        outline=False,
-    )
-    for name in ("panda_leftfinger", "panda_rightfinger"):
-        oMf = data.oMf[model.getFrameId(name)]
-        cv.segment(
-            oMf * np.array([0, 0, 0.0]),
-            oMf * np.array([0, 0, 0.052]),
-            0.008,
-            FINGER_RGB,
-            outline=False,
-        )
-    return cv.flush()
 
 
 def encode_jpeg(rgb: np.ndarray) -> bytes:
@@ -658,7 +292,7 @@ def build_records(
     j = 0
     while (t_rel := j * 10**9 // CAMERA_RATE_HZ) <= end:
         q, oMcube = state_at(model, data, ep, t_rel)
-        jpeg = encode_jpeg(render(model, data, cam, ep, q, oMcube))
+        jpeg = encode_jpeg(render(model, data, cam, ep.scene, q, oMcube))
         rx = t0 + t_rel + int(jitter[cam_topic].integers(25_000_000, 35_000_001))
         msg = {"header": header(t0 + t_rel, CAMERA_FRAME_ID), "format": "jpeg", "data": jpeg}
         recs.append(LogMessage(rx, cam_topic, msg, j))
@@ -690,17 +324,6 @@ def write_episode(out: Path, ep: Episode, recs: list[LogMessage]) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def _r(x: Any, nd: int = 6) -> Any:
-    """Round floats (recursively) for a tidy, stable JSON."""
-    if isinstance(x, np.ndarray):
-        return [_r(v, nd) for v in x.tolist()]
-    if isinstance(x, list | tuple):
-        return [_r(v, nd) for v in x]
-    if isinstance(x, float | np.floating):
-        return round(float(x), nd)
-    return x
-
-
 def episode_ground_truth(ep: Episode, recs: list[LogMessage], events: dict[str, Any]) -> dict:
     t0 = ep.start_t_ns
     counts: dict[str, int] = {topic: 0 for topic, _ in TOPICS}
@@ -710,15 +333,15 @@ def episode_ground_truth(ep: Episode, recs: list[LogMessage], events: dict[str, 
         "name": ep.name,
         "index": ep.index,
         "instruction": ep.instruction,
-        "cube_color": ep.cube_color,
-        "cube_color_rgb": list(PALETTE[ep.cube_color]),
-        "plate_color": ep.plate_color,
-        "plate_color_rgb": list(PALETTE[ep.plate_color]),
+        "cube_color": ep.scene.cube_color,
+        "cube_color_rgb": list(PALETTE[ep.scene.cube_color]),
+        "plate_color": ep.scene.plate_color,
+        "plate_color_rgb": list(PALETTE[ep.scene.plate_color]),
         "cube_size_m": CUBE_SIZE,
-        "cube_position": _r([*ep.cube_xy, CUBE_SIZE / 2]),
-        "cube_yaw": _r(ep.cube_yaw),
+        "cube_position": _r([*ep.scene.cube_xy, CUBE_SIZE / 2]),
+        "cube_yaw": _r(ep.scene.cube_yaw),
         "cube_final_position": _r(ep.cube_final),
-        "plate_position": _r([*ep.plate_xy, PLATE_HEIGHT]),
+        "plate_position": _r([*ep.scene.plate_xy, PLATE_HEIGHT]),
         "plate_radius_m": PLATE_RADIUS,
         "plate_height_m": PLATE_HEIGHT,
         "duration_s": _r(ep.duration_ns * 1e-9),
@@ -755,7 +378,7 @@ def episode_ground_truth(ep: Episode, recs: list[LogMessage], events: dict[str, 
             }
             for w in ep.waypoints
         ],
-        "q_start": _r(ep.q_start),
+        "q_start": _r(ep.scene.q_start),
         "fk_max_error_m": float(f"{ep.fk_max_err:.3e}"),
         "message_counts": counts,
     }
