@@ -1,0 +1,188 @@
+"""Mixture-of-Transformers: modality-specific experts around one shared attention (eq:mot_update).
+
+Each layer holds, per expert ("video" for the context and future-latent tokens, "action" for
+the action tokens), its own adaLN-modulated norms, QKV and output projections and FFN; the
+queries, keys and values of all tokens are concatenated and go through ONE softmax
+attention with an additive float mask (0 allowed, -inf masked, plus HPIM's log(beta + eps)
+on the action-query -> future-key logits). The sequence layout is::
+
+    [ context (text, state, progress, current frame) | future latents (F) | actions (H_a) ]
+      <------------------ video expert --------------> <-- action expert -->
+
+``joint_mask`` builds the joint-variant mask of DESIGN.md section 6; ``future_to_action=False``
+gives the action-only variant (action -> future closed).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Token counts of the three segments; slices into the concatenated sequence."""
+
+    context: int  # C: text + state + progress + current-frame tokens
+    current: int  # tokens of the current frame, the last ``current`` of the context
+    future: int  # F = future latent frames x spatial tokens
+    action: int  # H_a
+
+    @property
+    def total(self) -> int:
+        return self.context + self.future + self.action
+
+    @property
+    def video(self) -> int:
+        return self.context + self.future
+
+    @property
+    def context_cols(self) -> slice:
+        return slice(0, self.context)
+
+    @property
+    def current_cols(self) -> slice:
+        return slice(self.context - self.current, self.context)
+
+    @property
+    def future_cols(self) -> slice:
+        return slice(self.context, self.context + self.future)
+
+    @property
+    def action_rows(self) -> slice:
+        return slice(self.video, self.total)
+
+
+def joint_mask(layout: Layout, action_sees_future: bool = True, device: torch.device | None = None) -> Tensor:
+    """Boolean (L, L) mask, True = query row may attend to key column.
+
+    context <-> context; future -> context and future (the current frame never sees the future:
+    first-frame-causal); action -> context (current frame, text, state, progress), future
+    (joint variant only) and actions; nothing but actions sees actions.
+    """
+    n = layout.total
+    m = torch.zeros(n, n, dtype=torch.bool, device=device)
+    c, v = layout.context, layout.video
+    m[:c, :c] = True
+    m[c:v, :v] = True
+    m[v:, :c] = True
+    m[v:, v:] = True
+    if action_sees_future:
+        m[v:, c:v] = True
+    return m
+
+
+def timestep_embedding(sigma: Tensor, dim: int) -> Tensor:
+    """Sinusoidal embedding of the flow time sigma in [0, 1] (scaled by 1000, as Wan does): (...,) -> (..., dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=sigma.device, dtype=torch.float32) / half)
+    args = sigma.float()[..., None] * 1000.0 * freqs  # (..., half)
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class Expert(nn.Module):
+    """One expert's weights for one layer: adaLN(sigma) -> QKV | output -> adaLN -> FFN."""
+
+    def __init__(self, dim: int, ffn_mult: int) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_mult * dim), nn.GELU(), nn.Linear(ffn_mult * dim, dim))
+        self.modulation = nn.Linear(dim, 6 * dim)  # shift/scale/gate for attention and FFN, from emb(sigma)
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
+
+    def pre(self, x: Tensor, t_emb: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """QKV (B, N, 3D) of the modulated input, and the modulation kept for ``post``."""
+        mod = self.modulation(t_emb).chunk(6, dim=-1)  # 6 x (B, N, D)
+        h = self.norm1(x) * (1 + mod[1]) + mod[0]
+        return self.qkv(h), mod
+
+    def post(self, x: Tensor, attn: Tensor, mod: tuple[Tensor, ...]) -> Tensor:
+        x = x + mod[2] * self.out(attn)
+        h = self.norm2(x) * (1 + mod[4]) + mod[3]
+        return x + mod[5] * self.ffn(h)
+
+
+def shared_attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor) -> tuple[Tensor, Tensor]:
+    """softmax(q k^T / sqrt(d_h) + bias) v over ALL keys; q, k, v (B, H, L, d_h), bias (B, 1, L, L).
+
+    Returns the output (B, H, L, d_h) and the attention weights (B, H, L, L).
+    """
+    logits = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]) + bias  # (B, H, L, L)
+    weights = logits.softmax(dim=-1)
+    return weights @ v, weights
+
+
+BiasFn = Callable[[int, Tensor], Tensor]  # (layer, future hidden (B, F, D)) -> bias (B, 1, L, L)
+
+
+class MoTLayer(nn.Module):
+    def __init__(self, dim: int, heads: int, ffn_mult: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.video = Expert(dim, ffn_mult)
+        self.action = Expert(dim, ffn_mult)
+
+    def forward(
+        self,
+        h_video: Tensor,
+        h_action: Tensor,
+        emb_video: Tensor,
+        emb_action: Tensor,
+        bias: Tensor,
+        return_weights: bool = False,
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        b, nv, d = h_video.shape
+        qkv_v, mod_v = self.video.pre(h_video, emb_video)  # (B, Nv, 3D)
+        qkv_a, mod_a = self.action.pre(h_action, emb_action)  # (B, Na, 3D)
+        qkv = torch.cat([qkv_v, qkv_a], dim=1)  # (B, L, 3D)
+        q, k, v = qkv.reshape(b, qkv.shape[1], 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # (B, H, L, dh)
+        if return_weights:
+            out, weights = shared_attention(q, k, v, bias)
+        else:
+            out, weights = F.scaled_dot_product_attention(q, k, v, attn_mask=bias), None
+        out = out.transpose(1, 2).reshape(b, -1, d)  # (B, L, D)
+        return self.video.post(h_video, out[:, :nv], mod_v), self.action.post(h_action, out[:, nv:], mod_a), weights
+
+
+class MoT(nn.Module):
+    """A stack of MoT layers; ``bias_fn(l, h_future)`` supplies each layer's additive attention bias."""
+
+    def __init__(self, dim: int, heads: int, ffn_mult: int, layers: int) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"MoT width {dim} must be divisible by heads {heads}")
+        self.dim = dim
+        self.layers = nn.ModuleList(MoTLayer(dim, heads, ffn_mult) for _ in range(layers))
+        self.t_mlp_video = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.t_mlp_action = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(
+        self,
+        h_video: Tensor,
+        h_action: Tensor,
+        sigma_video: Tensor,
+        sigma_action: Tensor,
+        layout: Layout,
+        bias_fn: BiasFn,
+        return_weights: bool = False,
+    ) -> tuple[Tensor, Tensor, list[Tensor]]:
+        """h_video (B, C + F, D), h_action (B, H_a, D); sigma_video (B, C + F) per token (0 on context),
+        sigma_action (B, H_a) -> final hidden states and (optionally) every layer's attention weights."""
+        emb_v = self.t_mlp_video(timestep_embedding(sigma_video, self.dim))  # (B, C + F, D)
+        emb_a = self.t_mlp_action(timestep_embedding(sigma_action, self.dim))  # (B, H_a, D)
+        all_weights = []
+        for i, layer in enumerate(self.layers):
+            bias = bias_fn(i, h_video[:, layout.future_cols])  # (B, 1, L, L)
+            h_video, h_action, w = layer(h_video, h_action, emb_v, emb_a, bias, return_weights)
+            if w is not None:
+                all_weights.append(w)
+        return h_video, h_action, all_weights
