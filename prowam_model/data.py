@@ -139,18 +139,26 @@ class Window:
 class WindowStream:
     """B rows, each cycling through its own shuffled order of the episodes, W frames at a time.
 
-    The schedule is a pure function of (seed, step), so a resumed run sees the same windows.
+    The schedule is a pure function of (seed, row, step), so a resumed run sees the same
+    windows. ``rows`` selects a shard of the B global rows (data-parallel training: rank r
+    takes ``distributed.shard_rows(B)``); row b's schedule does not depend on which rows
+    a process holds, so the shards of all ranks, in order, are the single-process batch.
     """
 
-    def __init__(self, episodes: list[EpisodeData], batch: int, window: int, seed: int) -> None:
+    def __init__(
+        self, episodes: list[EpisodeData], batch: int, window: int, seed: int, rows: range | None = None
+    ) -> None:
         self.episodes = episodes
-        self.batch = batch
+        self.batch = batch  # B, the global number of rows
         self.window = window
         self.seed = seed
+        self.rows = range(batch) if rows is None else rows  # the global rows this stream yields
+        if self.rows and not (0 <= self.rows[0] and self.rows[-1] < batch):
+            raise ValueError(f"rows {self.rows} must lie in range({batch})")
         self.mean_length = float(np.mean([e.length for e in episodes]))
-        # per row: the sequence of (episode position, start frame) windows, extended lazily
-        self._plans: list[list[tuple[int, int]]] = [[] for _ in range(batch)]
-        self._cycles = [0] * batch
+        # per global row: the sequence of (episode position, start frame) windows, extended lazily
+        self._plans: dict[int, list[tuple[int, int]]] = {b: [] for b in self.rows}
+        self._cycles = dict.fromkeys(self.rows, 0)
 
     def _extend(self, row: int) -> None:
         rng = np.random.default_rng([self.seed, row, self._cycles[row]])
@@ -159,9 +167,9 @@ class WindowStream:
             self._plans[row].extend((e, s) for s in range(0, self.episodes[e].length, self.window))
 
     def at(self, step: int) -> Window:
-        """The windows of training step ``step`` (0-based)."""
+        """The windows of training step ``step`` (0-based), one per row of ``rows``."""
         rows = []
-        for b in range(self.batch):
+        for b in self.rows:
             while len(self._plans[b]) <= step:
                 self._extend(b)
             rows.append(self._plans[b][step])
