@@ -1,0 +1,137 @@
+"""Closed-loop evaluation of a policy on ``prowam/PickPlace-v0``.
+
+Metrics: the success rate, and the cumulative stage completion of the paper's real-world
+evaluation, ``S_k`` for k = 1..3 = the fraction of episodes that completed stages 1..k (grasp,
+transport, place): S_1 is the grasp rate, S_3 the success rate.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+from prowam_env.errors import EnvError
+from prowam_env.pick_place import ACTION_DIM, STAGES
+from prowam_env.world import FPS
+
+logger = logging.getLogger(__name__)
+
+
+class Policy(Protocol):
+    """What :func:`rollout` drives: ``reset()`` per episode, then one ``act`` per control step."""
+
+    def reset(self) -> None: ...
+
+    def act(self, observation: Mapping[str, np.ndarray], instruction: str) -> np.ndarray:
+        """An action chunk of shape (k, 8); row 0 is executed now."""
+        ...
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    seed: int  # reset(seed=...) of this episode
+    task: str  # the instruction
+    success: bool
+    stages: tuple[bool, ...]  # latched grasp, transport, place
+    steps: int  # control steps taken (15 Hz)
+
+
+def cumulative_stage_completion(stages: Sequence[Sequence[bool]]) -> list[float]:
+    """S_k for k = 1..K: the fraction of episodes whose stages 1..k all completed."""
+    if not stages:
+        raise EnvError("cumulative_stage_completion needs at least one episode")
+    n_stages = {len(s) for s in stages}
+    if len(n_stages) != 1:
+        raise EnvError(f"every episode must report the same number of stages, got {sorted(n_stages)}")
+    k_max = n_stages.pop()
+    return [sum(all(s[:k]) for s in stages) / len(stages) for k in range(1, k_max + 1)]
+
+
+@dataclass
+class RolloutResult:
+    episodes: list[EpisodeOutcome]
+    stage_names: tuple[str, ...] = STAGES
+    video_path: str | None = None  # MP4 of the first episode, if written
+    success_rate: float = field(init=False)
+    stage_completion: list[float] = field(init=False)  # S_1..S_K
+
+    def __post_init__(self) -> None:
+        if not self.episodes:
+            raise EnvError("RolloutResult needs at least one episode")
+        self.success_rate = sum(e.success for e in self.episodes) / len(self.episodes)
+        self.stage_completion = cumulative_stage_completion([e.stages for e in self.episodes])
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary: aggregates, S_k by name, and the per-episode outcomes."""
+        return {
+            "episodes": len(self.episodes),
+            "success_rate": self.success_rate,
+            "stage_completion": {f"S_{k}": s for k, s in enumerate(self.stage_completion, start=1)},
+            "stage_names": list(self.stage_names),
+            "mean_steps": float(np.mean([e.steps for e in self.episodes])),
+            "video_path": self.video_path,
+            "per_episode": [{**asdict(e), "stages": list(e.stages)} for e in self.episodes],
+        }
+
+
+def _write_video(path: Path, frames: Sequence[np.ndarray]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (w, h))
+    if not writer.isOpened():
+        raise EnvError(f"could not open an MP4 writer for {path}")
+    try:
+        for frame in frames:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+
+
+def rollout(
+    env: gym.Env,
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    video_path: Path | None = None,
+    progress: bool = False,
+) -> RolloutResult:
+    """Run ``episodes`` episodes (``env.reset(seed=seed + i)``, ``policy.reset()``, then
+    ``policy.act(obs, env.task)[0]`` per step until termination or truncation)."""
+    if episodes < 1:
+        raise EnvError(f"episodes must be >= 1, got {episodes}")
+    task_env = env.unwrapped
+    outcomes: list[EpisodeOutcome] = []
+    frames: list[np.ndarray] = []
+    for i in tqdm(range(episodes), desc="Rollout", unit="episode", disable=not progress):
+        obs, info = env.reset(seed=seed + i)
+        policy.reset()
+        record = video_path is not None and i == 0
+        if record:
+            frames.append(task_env.render())
+        done = False
+        steps = 0
+        while not done:
+            chunk = np.asarray(policy.act(obs, task_env.task))
+            if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != ACTION_DIM:
+                raise EnvError(f"policy.act must return an action chunk of shape (k, {ACTION_DIM}), got {chunk.shape}")
+            obs, _, terminated, truncated, info = env.step(chunk[0])
+            steps += 1
+            done = terminated or truncated
+            if record:
+                frames.append(task_env.render())
+        stages = tuple(bool(info["stages"][name]) for name in STAGES)
+        outcomes.append(EpisodeOutcome(seed + i, info["task"], bool(info["is_success"]), stages, steps))
+        logger.info("episode %d (seed %d): success %s, stages %s, %d steps", i, seed + i, stages[-1], stages, steps)
+    if video_path is not None:
+        _write_video(Path(video_path), frames)
+    result = RolloutResult(outcomes, video_path=str(video_path) if video_path is not None else None)
+    logger.info("rollout: success rate %.3f, S_k %s", result.success_rate, result.stage_completion)
+    return result
