@@ -39,7 +39,7 @@ class ScriptedExpert:
     """Open-loop replay of the generator's plan for ``env``'s current scene (call after ``env.reset``)."""
 
     def __init__(self, env: gym.Env, duration_scale: float = 1.0) -> None:
-        unwrapped = env.unwrapped
+        unwrapped = getattr(env, "unwrapped", env)
         if not isinstance(unwrapped, PickPlaceEnv):
             raise EnvError(f"ScriptedExpert needs a PickPlaceEnv, got {type(unwrapped).__name__}")
         if not duration_scale > 0.0:

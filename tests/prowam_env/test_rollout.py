@@ -1,0 +1,105 @@
+"""rollout(): success rate, cumulative stage completion S_k, video, policy-output checks."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from prowam_env import (
+    ENV_ID,
+    EnvError,
+    EpisodeOutcome,
+    PickPlaceConfig,
+    PickPlaceEnv,
+    RolloutResult,
+    ScriptedExpert,
+    cumulative_stage_completion,
+    rollout,
+)
+from prowam_env.world import GRIPPER_OPEN_CMD
+
+
+class OpenGripperExpert(ScriptedExpert):
+    """The expert's arm motion with the gripper always commanded open."""
+
+    def act(self, observation: Mapping[str, np.ndarray], instruction: str) -> np.ndarray:
+        chunk = super().act(observation, instruction).copy()
+        chunk[:, 7] = GRIPPER_OPEN_CMD
+        return chunk
+
+
+class FlatPolicy:
+    """Returns a single action instead of a chunk."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation: Mapping[str, np.ndarray], instruction: str) -> np.ndarray:
+        return np.zeros(8)
+
+
+def test_expert_rollout_succeeds_and_writes_the_first_episode_video(tmp_path: Path) -> None:
+    env = gym.make(ENV_ID)
+    video = tmp_path / "videos" / "episode_0.mp4"
+    result = rollout(env, ScriptedExpert(env), episodes=3, seed=10, video_path=video)
+    assert [e.seed for e in result.episodes] == [10, 11, 12]
+    assert [e.success for e in result.episodes] == [True, True, True]
+    assert result.success_rate == 1.0
+    assert result.stage_completion == [1.0, 1.0, 1.0]
+    assert all(e.stages == (True, True, True) for e in result.episodes)
+    assert all(e.task.startswith("pick up the ") for e in result.episodes)
+    # Video: the reset frame plus one per step, 128 x 128
+    cap = cv2.VideoCapture(str(video))
+    frames = []
+    while (frame := cap.read())[0]:
+        frames.append(frame[1])
+    cap.release()
+    assert len(frames) == result.episodes[0].steps + 1
+    assert frames[0].shape == (128, 128, 3)
+    # JSON summary
+    summary = json.loads(json.dumps(result.to_dict()))
+    assert summary["stage_completion"] == {"S_1": 1.0, "S_2": 1.0, "S_3": 1.0}
+    assert summary["video_path"] == str(video)
+    assert [e["seed"] for e in summary["per_episode"]] == [10, 11, 12]
+
+
+def test_open_gripper_policy_never_grasps() -> None:
+    env = PickPlaceEnv(PickPlaceConfig(max_steps=120))  # past the expert's whole schedule (<= 97 steps)
+    result = rollout(env, OpenGripperExpert(env), episodes=2, seed=0)
+    assert result.success_rate == 0.0
+    assert result.stage_completion == [0.0, 0.0, 0.0]
+    assert [e.steps for e in result.episodes] == [120, 120]  # truncated, not terminated
+
+
+def test_cumulative_stage_completion_arithmetic() -> None:
+    stages = [
+        (True, True, True),
+        (True, True, False),
+        (True, False, False),
+        (False, False, False),
+        (True, False, True),  # stage 3 without stage 2 does not count for S_3
+    ]
+    assert cumulative_stage_completion(stages) == [4 / 5, 2 / 5, 1 / 5]
+    outcomes = [EpisodeOutcome(i, "t", s[-1], s, 10 + i) for i, s in enumerate(stages)]
+    result = RolloutResult(outcomes)
+    assert result.success_rate == pytest.approx(2 / 5)
+    assert result.stage_completion == pytest.approx([0.8, 0.4, 0.2])
+    assert result.to_dict()["mean_steps"] == 12.0
+    with pytest.raises(EnvError, match="at least one episode"):
+        cumulative_stage_completion([])
+    with pytest.raises(EnvError, match="same number of stages"):
+        cumulative_stage_completion([(True,), (True, False)])
+
+
+def test_rollout_rejects_bad_policy_output_and_episode_count() -> None:
+    env = PickPlaceEnv()
+    with pytest.raises(EnvError, match=r"action chunk of shape \(k, 8\), got \(8,\)"):
+        rollout(env, FlatPolicy(), episodes=1, seed=0)
+    with pytest.raises(EnvError, match="episodes must be >= 1"):
+        rollout(env, FlatPolicy(), episodes=0, seed=0)
