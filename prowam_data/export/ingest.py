@@ -192,6 +192,12 @@ def _prepare_work_dir(work: Path, plan: dict[str, Any], resume: bool) -> int:
     return 0
 
 
+def quiet_worker() -> None:
+    """In a worker process: the library loggers the CLI quiets (spawned workers start unconfigured)."""
+    for noisy in ("lerobot", "datasets", "huggingface_hub", "libav"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
+
+
 def _run_shards(
     todo: list[tuple[int, Path]], mapping: Mapping, shards: Path, opts: IngestOptions
 ) -> Iterator[tuple[int, Path, dict[str, Any] | IngestError]]:
@@ -203,7 +209,7 @@ def _run_shards(
                 yield index, src, err
         return
     ctx = multiprocessing.get_context("spawn")  # torch and encoder threads do not survive fork
-    with cf.ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx) as pool:
+    with cf.ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=quiet_worker) as pool:
         futures = {pool.submit(ingest_one, i, s, mapping, shards, opts.repo_id): (i, s) for i, s in todo}
         try:
             for fut in cf.as_completed(futures):
@@ -233,9 +239,8 @@ def _aggregate(work: Path, indices: list[int], repo_id: str) -> Path:
     return agg
 
 
-def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> IngestReport:
-    """Ingest every log found under ``sources`` into ``opts.out``."""
-    t_start = time.perf_counter()
+def find_inputs(sources: list[Path], opts: IngestOptions) -> list[Path]:
+    """The logs under ``sources``, after checking that ``opts.out`` may be written."""
     out = opts.out
     try:
         logs = find_logs(sources)
@@ -247,6 +252,14 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
         raise IngestError(f"{out}: already exists; pass --overwrite to replace it")
     if out.resolve() in {p.resolve() for p in logs} or any(out.resolve() in p.resolve().parents for p in logs):
         raise IngestError(f"{out}: the output is inside an input")
+    return logs
+
+
+def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> IngestReport:
+    """Ingest every log found under ``sources`` into ``opts.out``."""
+    t_start = time.perf_counter()
+    out = opts.out
+    logs = find_inputs(sources, opts)
     report = IngestReport(out=out)
     with exclusive_lock(out):
         work = work_dir_for(out)
@@ -268,35 +281,53 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
                     summaries[index] = result
         finally:
             bar.close()
-        if not summaries:
-            raise IngestError(f"{out}: every input failed; nothing to write ({report.skipped[0]['error']})")
-        _check_consistent(summaries)
-        order = sorted(summaries)
-        agg = _aggregate(work, order, opts.repo_id)
-        report.episodes = [{**summaries[i], "episode_index": k} for k, i in enumerate(order)]
-        meta = {
-            "version": PROWAM_META_VERSION,
-            "prowam_version": __version__,
-            "repo_id": opts.repo_id,
-            "ingest": {
-                "mapping": mapping.raw,
-                "mapping_file": str(mapping.path),
-                "mapping_text": _mapping_text(mapping),
-                "robot": {
-                    "name": mapping.robot.name,
-                    "urdf": mapping.robot.urdf,
-                    "ee_frame": mapping.robot.ee_frame,
-                    "arms": mapping.robot.arms,
-                },
-                "episodes": report.episodes,
-                "skipped": report.skipped,
-            },
-        }
-        write_json_atomic(agg / PROWAM_META_FILE, meta)
-        replace_dir(agg, out, work / "previous")
-        shutil.rmtree(work)
+        finish(work, mapping, _mapping_text(mapping), opts.repo_id, summaries, report)
     report.seconds = time.perf_counter() - t_start
     return report
+
+
+def finish(
+    work: Path,
+    mapping: Mapping,
+    mapping_text: str,
+    repo_id: str,
+    summaries: dict[int, dict[str, Any]],
+    report: IngestReport,
+) -> None:
+    """Merge the finished shards of ``work`` (``summaries``: index -> shard summary) into ``report.out``.
+
+    The caller holds the output's lock. Fills ``report.episodes``; ``work`` is removed
+    once the dataset is in place.
+    """
+    out = report.out
+    if not summaries:
+        first = report.skipped[0]["error"] if report.skipped else "no episodes"
+        raise IngestError(f"{out}: every input failed; nothing to write ({first})")
+    _check_consistent(summaries)
+    order = sorted(summaries)
+    agg = _aggregate(work, order, repo_id)
+    report.episodes = [{**summaries[i], "episode_index": k} for k, i in enumerate(order)]
+    meta = {
+        "version": PROWAM_META_VERSION,
+        "prowam_version": __version__,
+        "repo_id": repo_id,
+        "ingest": {
+            "mapping": mapping.raw,
+            "mapping_file": str(mapping.path),
+            "mapping_text": mapping_text,
+            "robot": {
+                "name": mapping.robot.name,
+                "urdf": mapping.robot.urdf,
+                "ee_frame": mapping.robot.ee_frame,
+                "arms": mapping.robot.arms,
+            },
+            "episodes": report.episodes,
+            "skipped": report.skipped,
+        },
+    }
+    write_json_atomic(agg / PROWAM_META_FILE, meta)
+    replace_dir(agg, out, work / "previous")
+    shutil.rmtree(work)
 
 
 def _failed(err: IngestError, work: Path) -> IngestError:
@@ -328,4 +359,4 @@ def _check_consistent(summaries: dict[int, dict[str, Any]]) -> None:
             )
 
 
-__all__ = ["IngestError", "IngestOptions", "IngestReport", "ingest", "ingest_one"]
+__all__ = ["IngestError", "IngestOptions", "IngestReport", "find_inputs", "finish", "ingest", "ingest_one"]

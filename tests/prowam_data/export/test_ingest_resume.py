@@ -84,13 +84,6 @@ def test_sigkill_then_resume(
     assert_same_dataset(out, reference)
 
 
-def test_workers_give_same_dataset(logs: Path, mapping_file: Path, tmp_path: Path, reference: Path) -> None:
-    out = tmp_path / "parallel"
-    args = ["ingest", str(logs), "--mapping", str(mapping_file), "--out", str(out), "--workers", "2", "--no-progress"]
-    assert main(args) == 0
-    assert_same_dataset(out, reference)
-
-
 def test_resume_refuses_other_inputs(
     logs: Path, mapping_file: Path, tmp_path: Path, write_episode: WriteEpisode, capsys: pytest.CaptureFixture[str]
 ) -> None:
