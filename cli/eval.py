@@ -1,20 +1,32 @@
-"""``prowam eval RUN_DIR [DATASET_DIR]``: metrics and plots on held-out episodes.
+"""``prowam eval RUN_DIR [DATASET_DIR]``: metrics and plots on held-out episodes, closed-loop rollouts.
 
-``--stage progress`` (a stage-1 run): Spearman (VOC) and Kendall correlation of the
-predicted semantic completion with time, backward steps, error against mu_t;
-metrics.json and PNGs in RUN_DIR/eval_progress (or --out). The WAM metrics and
-closed-loop rollouts (``--stage wam``, ``--env``) are not built yet.
+A stage-1 run (``--stage progress``, detected from the run): Spearman (VOC) and Kendall
+correlation of the predicted semantic completion with time, backward steps, error against
+mu_t; metrics.json and PNGs in RUN_DIR/eval_progress (or --out).
+
+A stage-2 run (``--stage wam``): action-chunk L1/MSE (overall and by horizon step) after
+Euler flow-matching sampling, gate accuracy/BCE/AUROC against the weak labels on valid
+frames, relevance statistics (top-20% mass, split across future frames) by gate label, and
+the frozen SS-DTPE's progress metrics; metrics.json and PNGs in RUN_DIR/eval_wam.
+
+``--env NAME`` rolls a stage-2 run out in a gymnasium environment (``prowam/PickPlace-v0``
+is the sample task; ``module:id`` imports a module that registers its own) for
+``--episodes N`` episodes and reports the success rate and the cumulative stage completion
+S_k; ``--video FILE.mp4`` records the first episode.
 
 Usage examples:
-    prowam eval runs/sample/progress runs/sample/dataset --stage progress
+    prowam eval runs/sample/progress runs/sample/dataset
+    prowam eval runs/sample/wam runs/sample/dataset --stage wam
+    prowam eval runs/sample/wam --env prowam/PickPlace-v0 --episodes 10 --video runs/sample/rollout.mp4
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from prowam_cli._common import EXIT_OK, fail, not_built_run
+from prowam_cli._common import EXIT_OK, EXIT_USAGE, fail
 
 HELP = "metrics and plots on held-out episodes; closed-loop rollouts in a gymnasium env"
 
@@ -25,30 +37,64 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     p.add_argument("dataset", type=Path, nargs="?", metavar="DATASET_DIR", help="default: the run's dataset")
-    p.add_argument("--stage", choices=("progress", "wam"), default="progress")
-    p.add_argument("--out", type=Path, help="output folder (default RUN_DIR/eval_<stage>)")
+    p.add_argument("--stage", choices=("progress", "wam"), help="default: the run's stage")
+    p.add_argument("--out", type=Path, help="output folder (default RUN_DIR/eval_<stage> or RUN_DIR/eval_closed_loop)")
     p.add_argument("--checkpoint", type=Path, help="a checkpoint folder (default RUN_DIR/checkpoints/last)")
-    p.add_argument("--episodes", type=str, help="comma-separated episode indices (default: the held-out split)")
-    p.add_argument("--env", help="closed-loop rollouts in this gymnasium env (not built yet)")
+    p.add_argument(
+        "--episodes",
+        type=str,
+        help="offline: comma-separated episode indices (default: the held-out split); with --env: how many rollouts "
+        "(default 10)",
+    )
+    p.add_argument("--stride", type=int, default=1, help="offline wam: evaluate every STRIDE-th frame (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="sampling noise seed; with --env the first reset seed")
+    p.add_argument("--env", help="closed loop: a gymnasium env id (e.g. prowam/PickPlace-v0)")
+    p.add_argument("--video", type=Path, help="closed loop: write the first rollout as an MP4")
+    p.add_argument("--n-action-steps", type=int, help="closed loop: actions executed per chunk (default H_a / 2)")
     p.set_defaults(run=run)
 
 
+def _stage_of(run_dir: Path) -> str | None:
+    from prowam_model.checkpoint import last_checkpoint, read_config
+
+    ckpt = last_checkpoint(run_dir)
+    return None if ckpt is None else read_config(ckpt).get("stage")
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.stage == "wam" or args.env:
-        return not_built_run("eval --stage wam / --env")
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
     from prowam_model.data import DataError
-    from prowam_model.eval_progress import evaluate_progress
     from prowam_model.text import TextError
 
+    errors = (CheckpointError, DataError, DatasetError, TextError)
     try:
-        episodes = [int(e) for e in args.episodes.split(",")] if args.episodes else None
-        metrics = evaluate_progress(args.run_dir, args.dataset, args.out, episodes, args.checkpoint)
-    except (CheckpointError, DataError, DatasetError, TextError) as err:
+        stage = args.stage or _stage_of(args.run_dir) or "progress"
+        if args.env:
+            if stage != "wam":
+                print(f"prowam eval --env needs a stage-2 (wam) run; {args.run_dir} is {stage}", file=sys.stderr)
+                return EXIT_USAGE
+            return _closed_loop(args)
+        if stage == "wam":
+            return _offline_wam(args)
+        return _progress(args)
+    except errors as err:
         return fail(str(err))
     except ValueError as err:
         return fail(f"{args.run_dir}: {err}")
+
+
+def _episodes(args: argparse.Namespace) -> list[int] | None:
+    try:
+        return [int(e) for e in args.episodes.split(",")] if args.episodes else None
+    except ValueError as err:
+        raise ValueError(f"--episodes {args.episodes!r} is not a comma-separated list of episode indices") from err
+
+
+def _progress(args: argparse.Namespace) -> int:
+    from prowam_model.eval_progress import evaluate_progress
+
+    metrics = evaluate_progress(args.run_dir, args.dataset, args.out, _episodes(args), args.checkpoint)
     print(f"progress on held-out episodes {metrics['episodes']} ({metrics['checkpoint']})")
     print(f"{'episode':>7}  {'frames':>6}  {'spearman':>8}  {'kendall':>7}  {'backward':>8}  {'|s-mu|':>6}")
     for ep, m in metrics["per_episode"].items():
@@ -63,4 +109,58 @@ def run(args: argparse.Namespace) -> int:
     )
     out = args.out or args.run_dir / "eval_progress"
     print(f"wrote {out / 'metrics.json'} and plots")
+    return EXIT_OK
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def _offline_wam(args: argparse.Namespace) -> int:
+    from prowam_model.eval_wam import evaluate_wam
+
+    if args.stride < 1:
+        raise ValueError(f"--stride must be >= 1, got {args.stride}")
+    m = evaluate_wam(args.run_dir, args.dataset, args.out, args.checkpoint, _episodes(args), args.stride, args.seed)
+    a, g = m["action"], m["gate"]
+    print(f"{m['variant']} on held-out episodes {m['episodes']} ({m['checkpoint']})")
+    print(f"action chunk  L1 {a['l1']:.4f}  MSE {a['mse']:.5f}  (L1 at step 1 {a['l1_by_step'][0]:.4f}, "
+          f"at step {len(a['l1_by_step'])} {a['l1_by_step'][-1]:.4f})")  # fmt: skip
+    if g.get("available", True):
+        print(f"gate d_t      AUROC {_fmt(g['auroc'])}  accuracy {_fmt(g['accuracy'])}  BCE {_fmt(g['bce'])}  "
+              f"({g['frames']} valid frames)")  # fmt: skip
+    rel = m["relevance"]
+    if rel.get("available"):
+        for name in ("transit_y1", "interaction_y0"):
+            if name in rel:
+                r = rel[name]
+                share = ", ".join(f"{s:.3f}" for s in r["future_frame_share"])
+                print(f"relevance {name:<15} top-20% mass {r['top20_mass']:.3f}  future-frame share [{share}]")
+    p = m["progress"]
+    print(f"progress      mean Spearman {p['mean_spearman']:.3f}  Kendall {p['mean_kendall']:.3f}")
+    print(f"wrote {Path(m['out']) / 'metrics.json'} and plots")
+    return EXIT_OK
+
+
+def _closed_loop(args: argparse.Namespace) -> int:
+    from prowam_env import EnvError
+    from prowam_model.eval_closed_loop import EnvSetupError, evaluate_closed_loop
+    from prowam_model.policy import PolicyError
+
+    try:
+        n = int(args.episodes) if args.episodes else 10
+    except ValueError:
+        return fail(f"--episodes {args.episodes!r}: with --env it is a number of rollouts")
+    try:
+        m = evaluate_closed_loop(
+            args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
+            progress=sys.stderr.isatty(),
+        )  # fmt: skip
+    except (EnvSetupError, EnvError, PolicyError) as err:
+        return fail(str(err))
+    sk = "  ".join(f"{name} {s:.2f}" for name, s in m["stage_completion"].items())
+    print(f"{m['variant']} in {m['env']}: {m['episodes']} episodes, success rate {m['success_rate']:.2f}; {sk}")
+    if m.get("video_path"):
+        print(f"video of the first rollout: {m['video_path']}")
+    print(f"wrote {Path(m['out']) / 'closed_loop.json'}")
     return EXIT_OK

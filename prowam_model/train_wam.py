@@ -1,0 +1,299 @@
+"""Stage 2: the joint WAM with HPIM on a frozen SS-DTPE (``prowam train --stage wam --progress RUN1``).
+
+Loss L_act + L_vid + lambda_gate L_gate (eq:hpim_training_objective); the SS-DTPE of the
+stage-1 run is loaded, frozen (``requires_grad`` off, eval mode) and copied into the stage-2
+checkpoint, so a stage-2 run is self-contained for eval and online use. Its Z_t are computed
+once per episode and cached. Same optimizer, schedule, clipping, checkpoint and resume rules
+as stage 1; the held-out episodes are those of the stage-1 run (the progress encoder never
+saw them either).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from prowam_model.checkpoint import (
+    CheckpointError,
+    last_checkpoint,
+    load_training_state,
+    load_weights,
+    read_config,
+    read_weights,
+    save_checkpoint,
+)
+from prowam_model.data import load_episodes
+from prowam_model.train_progress import ProgressModel, TaskText, build_model, cosine_schedule, task_text
+from prowam_model.wam import JointWAM, WAMConfig
+from prowam_model.wam_data import FrameSampler, Normalizer, WAMDataset, collate, load_wam_dataset
+
+logger = logging.getLogger(__name__)
+
+
+class WAMTrainConfigError(ValueError):
+    """A stage-2 config that cannot be used; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class WAMTrainConfig:
+    """Every optimisation hyper-parameter of stage 2."""
+
+    steps: int = 1500  # optimizer steps
+    batch_size: int = 32  # frames per step
+    lr: float = 1e-3  # AdamW learning rate (paper: 1e-4 for the full-size model)
+    weight_decay: float = 1e-2  # AdamW weight decay (paper)
+    warmup_steps: int = 50  # linear warm-up before the cosine decay
+    grad_clip: float = 1.0  # max gradient norm (paper)
+    seed: int = 0
+    checkpoint_every: int = 500
+    log_every: int = 25
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
+        if self.warmup_steps >= self.steps:
+            raise ValueError(f"warmup_steps = {self.warmup_steps} must be below steps = {self.steps}")
+
+
+def load_wam_config(path: Path | None) -> tuple[WAMConfig, WAMTrainConfig]:
+    """[model] (any WAMConfig field), [model.hpim], [model.flow] and [train] from TOML."""
+    from prowam_data.tomlconfig import check_keys, dataclass_from
+    from prowam_model.flow import FlowConfig
+    from prowam_model.hpim import HPIMConfig
+
+    if path is None:  # the CPU default, as configs/wam_cpu.toml
+        return WAMConfig(), WAMTrainConfig()
+    try:
+        table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as err:
+        raise WAMTrainConfigError(f"{path}: cannot read config ({err.strerror or err})") from err
+    except tomllib.TOMLDecodeError as err:
+        raise WAMTrainConfigError(f"{path}: not valid TOML ({err})") from err
+    check_keys(WAMTrainConfigError, Path(path), "top level", table, {"model", "train"})
+    model = dict(table.get("model", {}))
+    hpim = dataclass_from(HPIMConfig, model.pop("hpim", {}), "model.hpim", Path(path), WAMTrainConfigError)
+    flow = dataclass_from(FlowConfig, model.pop("flow", {}), "model.flow", Path(path), WAMTrainConfigError)
+    checked = dataclass_from(WAMConfig, model, "model", Path(path), WAMTrainConfigError)
+    model_cfg = dataclasses.replace(checked, hpim=hpim, flow=flow)
+    train_cfg = dataclass_from(WAMTrainConfig, table.get("train", {}), "train", Path(path), WAMTrainConfigError)
+    return model_cfg, train_cfg
+
+
+class ProWAM(nn.Module):
+    """The frozen SS-DTPE (``progress``) and the joint WAM with HPIM (``wam``), saved together."""
+
+    def __init__(self, progress: ProgressModel, wam: JointWAM) -> None:
+        super().__init__()
+        self.progress = progress
+        self.wam = wam
+        self.freeze_progress()
+
+    def freeze_progress(self) -> None:
+        self.progress.eval()
+        for p in self.progress.parameters():
+            p.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> ProWAM:
+        super().train(mode)
+        self.progress.eval()  # frozen: never in training mode
+        return self
+
+
+def load_progress_run(run: Path) -> tuple[dict[str, Any], ProgressModel, Path]:
+    """The stage-1 run's config, its SS-DTPE (weights loaded, frozen) and checkpoint path."""
+    from prowam_model.eval_progress import load_run
+
+    try:
+        return load_run(Path(run))
+    except FileNotFoundError as err:
+        raise CheckpointError(f"{run}: not a stage-1 run ({err})") from err
+
+
+def build_prowam(config: dict[str, Any]) -> ProWAM:
+    """The model a stage-2 config.json describes (weights not loaded)."""
+    progress = build_model(config["progress_config"])
+    wam_cfg = WAMConfig.from_dict(config["model"])
+    pc = progress.encoder.cfg
+    wam = JointWAM(
+        wam_cfg,
+        action_dim=int(config["action_dim"]),
+        state_dim=int(config["state_dim"]),
+        text_dim=int(config["text_dim"]),
+        progress_dim=pc.hidden,
+        progress_tokens=pc.progress_tokens,
+    )
+    return ProWAM(progress, wam)
+
+
+def load_wam_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, Any], ProWAM, Path]:
+    """A stage-2 run's config, model (eval mode) and checkpoint path."""
+    run = Path(run)
+    ckpt = Path(checkpoint) if checkpoint else last_checkpoint(run)
+    if ckpt is None:
+        raise CheckpointError(f"{run}: no checkpoint (checkpoints/last missing); train first")
+    config = read_config(ckpt)
+    if config.get("stage") != "wam":
+        raise CheckpointError(f"{ckpt}: a {config.get('stage')!r} checkpoint, not a wam (stage 2) one")
+    weights = read_weights(ckpt)
+    missing = [k for k in ("model", "progress_config", "action_dim", "state_dim", "text_dim") if k not in config]
+    if missing:
+        raise CheckpointError(f"{ckpt}: config.json lacks {', '.join(missing)}")
+    model = build_prowam(config)
+    load_weights(model, ckpt, weights)
+    model.eval()
+    return config, model, ckpt
+
+
+@dataclass
+class WAMTrainResult:
+    run: Path
+    steps: int
+    losses: list[dict[str, float]]
+    train_episodes: list[int]
+    val_episodes: list[int]
+
+
+def train_wam(
+    dataset: Path,
+    run: Path,
+    progress_run: Path,
+    model_cfg: WAMConfig,
+    train_cfg: WAMTrainConfig,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = False,
+    stop_after: int | None = None,
+) -> WAMTrainResult:
+    """Train the WAM + HPIM on ``dataset`` into ``run`` with the frozen SS-DTPE of ``progress_run``."""
+    from prowam_data.fsutil import exclusive_lock
+
+    run = Path(run)
+    with exclusive_lock(run):
+        return _train(dataset, run, Path(progress_run), model_cfg, train_cfg, device, resume, progress, stop_after)
+
+
+def prepare(dataset: Path, p_config: dict[str, Any], progress_model: ProgressModel) -> tuple[WAMDataset, TaskText]:
+    """The dataset with its cached Z_t and the task text, for the SS-DTPE of ``p_config`` (training and eval)."""
+    from prowam_model.eval_progress import _text_encoder
+
+    image_size = progress_model.encoder.cfg.image_size
+    image_key = p_config.get("image_key") or None
+    episodes = load_episodes(dataset, image_key, image_size)
+    text = task_text(_text_encoder(p_config), episodes, dataset)
+    return load_wam_dataset(dataset, episodes, image_key, progress_model, text), text
+
+
+def _train(
+    dataset: Path,
+    run: Path,
+    progress_run: Path,
+    model_cfg: WAMConfig,
+    train_cfg: WAMTrainConfig,
+    device: str,
+    resume: bool,
+    progress: bool,
+    stop_after: int | None,
+) -> WAMTrainResult:
+    from lerobot.utils.random_utils import set_seed
+    from tqdm import tqdm
+
+    dev = torch.device(device)
+    set_seed(train_cfg.seed)
+    p_config, progress_model, p_ckpt = load_progress_run(progress_run)
+    data, text = prepare(dataset, p_config, progress_model)
+    model_cfg = dataclasses.replace(model_cfg, image_size=progress_model.encoder.cfg.image_size)
+    train_ids = [int(i) for i in p_config["train_episodes"]]
+    val_ids = [int(i) for i in p_config["val_episodes"]]
+    train_eps = [e for e in data.episodes if e.base.episode_index in train_ids]
+    if not train_eps:
+        raise CheckpointError(f"{progress_run}: none of its training episodes {train_ids} is in {dataset}")
+    mean_length = float(sum(e.length for e in train_eps) / len(train_eps))
+    model_cfg = dataclasses.replace(model_cfg, mean_episode_length=mean_length)
+    first = train_eps[0]
+    pc = progress_model.encoder.cfg
+    wam = JointWAM(
+        model_cfg,
+        action_dim=first.action.shape[1],
+        state_dim=first.state.shape[1],
+        text_dim=pc.text_dim,
+        progress_dim=pc.hidden,
+        progress_tokens=pc.progress_tokens,
+    )
+    model = ProWAM(progress_model, wam).to(dev)
+    opt = torch.optim.AdamW(model.wam.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    config = {
+        "stage": "wam",
+        "dataset": str(Path(dataset).resolve()),
+        "model": model_cfg.to_dict(),
+        "train": dataclasses.asdict(train_cfg),
+        "action_dim": first.action.shape[1],
+        "state_dim": first.state.shape[1],
+        "text_dim": wam.text_dim,
+        "image_key": data.image_key,
+        "progress_run": str(progress_run.resolve()),
+        "progress_checkpoint": str(p_ckpt),
+        "progress_config": p_config,
+        "state_norm": data.state_norm.to_dict(),
+        "action_norm": data.action_norm.to_dict(),
+        "train_episodes": train_ids,
+        "val_episodes": val_ids,
+    }
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(train_cfg))  # type: ignore[arg-type]
+    start = 0
+    ckpt = last_checkpoint(run) if resume else None
+    if ckpt is not None:
+        load_weights(model, ckpt)
+        model.freeze_progress()
+        loop, _ = load_training_state(ckpt, opt)
+        start = int(loop["step"])
+        sched.last_epoch = start
+        logger.info("resumed %s at step %d", run, start)
+    elif run.exists() and any(run.iterdir()) and not resume:
+        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    sampler = FrameSampler(train_eps, train_cfg.batch_size, train_cfg.seed)
+    losses: list[dict[str, float]] = []
+    end = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
+    bar = tqdm(range(start, end), desc="Training WAM", unit="step", disable=not progress, initial=start,
+               total=train_cfg.steps)  # fmt: skip
+    model.train()
+    with (run / "log.jsonl").open("a") as log:
+        for step in bar:
+            batch = collate(train_eps, sampler.at(step), model_cfg, text, progress_model, mean_length).to(dev)
+            gen = torch.Generator(device=dev).manual_seed(train_cfg.seed * 1_000_003 + step)
+            out = model.wam(batch, generator=gen)
+            opt.zero_grad(set_to_none=True)
+            out.loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.wam.parameters(), train_cfg.grad_clip)
+            opt.step()
+            sched.step()
+            if (step + 1) % train_cfg.log_every == 0 or step == start:
+                row = {
+                    "step": step + 1,
+                    "lr": sched.get_last_lr()[0],
+                    "grad_norm": float(grad_norm),
+                    "total": float(out.loss.detach()),
+                    **{k: float(v.detach()) for k, v in out.parts.items()},
+                }
+                losses.append(row)
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                bar.set_postfix(loss=f"{row['total']:.3f}", act=f"{row['act']:.3f}", vid=f"{row['vid']:.3f}")
+            if (step + 1) % train_cfg.checkpoint_every == 0 or step + 1 == train_cfg.steps:
+                save_checkpoint(run, step + 1, model, config, opt, {}, {"lr": sched.get_last_lr()[0]})
+    return WAMTrainResult(run, end, losses, train_ids, val_ids)
+
+
+def normalizers(config: dict[str, Any]) -> tuple[Normalizer, Normalizer]:
+    """(state, action) normalisers recorded in a stage-2 config."""
+    return Normalizer.from_dict(config["state_norm"]), Normalizer.from_dict(config["action_norm"])
