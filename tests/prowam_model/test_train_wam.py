@@ -1,0 +1,178 @@
+"""Stage 2 end to end on the sample with tiny configs: loss falls, SS-DTPE stays bit-identical,
+resume is exact, offline eval and the online policy work, bad inputs fail with one line."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from prowam_cli.main import main
+from prowam_model.flow import FlowConfig
+from prowam_model.hpim import HPIMConfig
+from prowam_model.ss_dtpe import SSDTPEConfig
+from prowam_model.train_progress import TrainConfig, train_progress
+from prowam_model.train_wam import WAMTrainConfig, train_wam
+from prowam_model.wam import WAMConfig
+
+REPO = Path(__file__).resolve().parents[2]
+TINY_P = SSDTPEConfig.cpu_preset(
+    hidden=16, heads=2, ffn_mult=2, progress_tokens=2, mamba_state=4, obs_channels=8, image_size=(32, 32), temp_dim=8
+)
+TINY_W = WAMConfig(
+    dim=16, heads=2, ffn_mult=2, layers=3, action_horizon=4, future_frames=2, frame_stride=2, latent_resolution=8,
+    latent_patch=4, hpim=HPIMConfig(dim=8, heads=2), flow=FlowConfig(infer_steps=2),
+)  # fmt: skip
+TINY_T = WAMTrainConfig(steps=60, batch_size=8, lr=3e-3, warmup_steps=0, checkpoint_every=30, log_every=1)
+
+
+@pytest.fixture(scope="module")
+def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A gate- and prefix-labeled copy of the sample, and a tiny stage-1 run on it."""
+    root = tmp_path_factory.mktemp("wam") / "dataset"
+    shutil.copytree(sample_dataset, root)
+    assert main(["label-gates", str(root), "--config", str(REPO / "sample_data" / "labels.toml")]) == 0
+    assert main(["label-prefix", str(root)]) == 0
+    run = root.parent / "progress"
+    train_progress(root, run, TINY_P, TrainConfig(steps=4, batch_size=2, window=4, checkpoint_every=4, log_every=1))
+    return root, run
+
+
+@pytest.fixture(scope="module")
+def stage2(stage1: tuple[Path, Path]) -> Path:
+    root, progress = stage1
+    run = root.parent / "wam"
+    train_wam(root, run, progress, TINY_W, TINY_T)
+    return run
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_stage2_loss_falls_and_ss_dtpe_stays_bit_identical(stage1: tuple[Path, Path], stage2: Path) -> None:
+    _, progress = stage1
+    rows = [json.loads(line) for line in (stage2 / "log.jsonl").read_text().splitlines()]
+    first = np.mean([r["act"] + r["vid"] for r in rows[:10]])
+    last = np.mean([r["act"] + r["vid"] for r in rows[-10:]])
+    assert last < 0.9 * first, (first, last)
+    assert all("gate" in r for r in rows)
+    p1 = load_file(progress / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    p2 = load_file(stage2 / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    frozen = {k.removeprefix("progress."): v for k, v in p2.items() if k.startswith("progress.")}
+    assert frozen.keys() == p1.keys()
+    for k, v in p1.items():
+        assert torch.equal(frozen[k], v), k  # bit-identical
+    assert any(k.startswith("wam.hpim.") for k in p2)
+
+
+def test_stage1_checkpoint_files_are_untouched_by_stage2(stage1: tuple[Path, Path], tmp_path: Path) -> None:
+    root, progress = stage1
+    files = sorted(p for p in (progress / "checkpoints").rglob("*") if p.is_file())
+    before = {p: _sha(p) for p in files}
+    cfg = WAMTrainConfig(steps=3, batch_size=2, warmup_steps=0, checkpoint_every=3, log_every=1)
+    train_wam(root, tmp_path / "w", progress, TINY_W, cfg)
+    assert {p: _sha(p) for p in files} == before
+
+
+def test_resume_reaches_the_same_parameters(stage1: tuple[Path, Path], tmp_path: Path) -> None:
+    root, progress = stage1
+    cfg = WAMTrainConfig(steps=6, batch_size=4, lr=1e-3, warmup_steps=0, checkpoint_every=3, log_every=1)
+    train_wam(root, tmp_path / "full", progress, TINY_W, cfg)
+    train_wam(root, tmp_path / "part", progress, TINY_W, cfg, stop_after=3)
+    train_wam(root, tmp_path / "part", progress, TINY_W, cfg, resume=True)
+    a = load_file(tmp_path / "full" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    b = load_file(tmp_path / "part" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_offline_eval_writes_metrics_naming_checkpoint_dataset_and_episodes(
+    stage1: tuple[Path, Path], stage2: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, _ = stage1
+    out = tmp_path / "eval"
+    assert main(["eval", str(stage2), str(root), "--out", str(out), "--stride", "4"]) == 0
+    printed = capsys.readouterr().out
+    assert "action chunk" in printed and "gate d_t" in printed
+    m = json.loads((out / "metrics.json").read_text())
+    config = json.loads((stage2 / "config.json").read_text())
+    assert m["episodes"] == config["val_episodes"]
+    assert Path(m["checkpoint"]).name == "000060" and m["dataset"] == str(root.resolve())
+    assert len(m["action"]["l1_by_step"]) == TINY_W.action_horizon and m["action"]["l1"] > 0
+    assert 0.0 <= m["gate"]["accuracy"] <= 1.0 and m["gate"]["frames"] > 0
+    assert m["relevance"]["available"] and len(m["relevance"]["all"]["future_frame_share"]) == 2
+    assert abs(sum(m["relevance"]["all"]["future_frame_share"]) - 1.0) < 1e-5
+    assert (out / "gate.png").stat().st_size > 0 and (out / "relevance.png").stat().st_size > 0
+
+
+def test_policy_updates_progress_every_tick_and_replans_every_n_action_steps(stage2: Path) -> None:
+    from prowam_model.policy import ProWAMPolicy
+
+    policy = ProWAMPolicy.from_run(stage2, n_action_steps=3)
+    calls = []
+    sample = policy.model.wam.sample
+    policy.model.wam.sample = lambda *a, **k: calls.append(1) or sample(*a, **k)  # type: ignore[method-assign]
+    obs = {"observation.images.front": np.zeros((128, 128, 3), np.uint8), "observation.state": np.zeros(9, np.float32)}
+    chunks, states = [], []
+    for _ in range(7):
+        chunks.append(policy.act(obs, "pick up the red cube and place it on the blue plate"))
+        states.append(policy._state.z.clone())
+    assert len(calls) == 3  # ticks 0, 3, 6
+    assert [len(c) for c in chunks] == [3, 2, 1, 3, 2, 1, 3]
+    assert np.allclose(chunks[1], chunks[0][1:])  # the same chunk, one action executed
+    assert not torch.equal(states[0], states[1])  # SS-DTPE advanced on a tick without replanning
+    policy.reset()
+    again = policy.act(obs, "pick up the red cube and place it on the blue plate")
+    assert np.allclose(again, chunks[0])  # reset: same memory, same noise
+
+
+def test_policy_rejects_bad_observations(stage2: Path) -> None:
+    from prowam_model.policy import PolicyError, ProWAMPolicy
+
+    policy = ProWAMPolicy.from_run(stage2)
+    with pytest.raises(PolicyError, match="observation has no 'observation.images.front'"):
+        policy.act({"observation.state": np.zeros(9)}, "x")
+    with pytest.raises(PolicyError, match="has 7 values, the run expects 9"):
+        policy.act({"observation.images.front": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(7)}, "x")
+
+
+def test_closed_loop_eval_reports_success_and_stage_completion(
+    stage2: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cl"
+    args = ["eval", str(stage2), "--env", "prowam/PickPlace-v0", "--episodes", "1", "--out", str(out)]
+    assert main(args + ["--video", str(tmp_path / "r.mp4")]) == 0
+    assert "success rate" in capsys.readouterr().out
+    m = json.loads((out / "closed_loop.json").read_text())
+    assert m["episodes"] == 1 and set(m["stage_completion"]) == {"S_1", "S_2", "S_3"}
+    assert (tmp_path / "r.mp4").stat().st_size > 0
+
+
+def test_bad_inputs_fail_with_one_line(
+    stage1: tuple[Path, Path], sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, progress = stage1
+    assert main(["train", str(root), "--stage", "wam", "--out", str(tmp_path / "a")]) == 1
+    assert "needs --progress" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[model]\nlayers = 0\n")
+    args = ["train", str(root), "--stage", "wam", "--progress", str(progress), "--out", str(tmp_path / "b")]
+    assert main(args + ["--config", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "wam.layers must be >= 1" in err and err.count("\n") == 1
+    bad.write_text("[model]\nlayerz = 4\n")
+    assert main(args + ["--config", str(bad)]) == 1
+    assert "layerz" in capsys.readouterr().err
+    assert main(["train", str(sample_dataset), "--stage", "wam", "--progress", str(progress), "--out",
+                 str(tmp_path / "c")]) == 1  # fmt: skip
+    assert "label-" in capsys.readouterr().err
+    assert main(["train", str(root), "--stage", "wam", "--progress", str(tmp_path), "--out", str(tmp_path / "d")]) == 1
+    assert "no checkpoint" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path / "nothing"), "--env", "prowam/PickPlace-v0"]) == 2
