@@ -4,6 +4,7 @@ Usage examples:
     prowam label-gates runs/sample/dataset --config sample_data/labels.toml
     prowam label-gates other_lerobot_dataset --robot so101 --state-key observation.state --gripper-key ""
     prowam label-gates ds --urdf my_arm.urdf --ee-frame tool0 --joint-names j1,j2,j3,j4,j5,j6
+    prowam label-gates big_dataset --workers 8 --no-plots     # episodes in 8 processes
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--height-band", type=float, nargs=2, metavar=("LOW_M", "HIGH_M"), help="EE height band (m)")
     p.add_argument("--plots", type=Path, help="timeline PNG folder (default: DATASET_DIR.gate_plots next to it)")
     p.add_argument("--no-plots", action="store_true", help="no PNG timelines")
+    p.add_argument(
+        "--workers", type=int, default=1, metavar="N", help="episodes labeled in parallel (default 1; same labels)"
+    )
     p.set_defaults(run=run)
 
 
@@ -89,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = _with_flags(load_label_config(args.config), args)
         plots = None if args.no_plots else (args.plots or args.dataset.parent / f"{args.dataset.name}.gate_plots")
-        report = label_gates(args.dataset, cfg, plots, progress=sys.stderr.isatty())
+        report = label_gates(args.dataset, cfg, plots, progress=sys.stderr.isatty(), workers=args.workers)
     except (DatasetError, LabelConfigError, LockedError, MetaError) as err:
         return fail(str(err))
     except KinematicsError as err:

@@ -8,6 +8,7 @@ meta/prowam.json.
 Usage examples:
     prowam label-prefix runs/sample/dataset
     prowam label-prefix ds --sigma 2.0 --tokenizer words
+    prowam label-prefix big_dataset --workers 4
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=DEFAULT_TOKENIZER,
         help="'minilm' (default, offline all-MiniLM-L6-v2), 'words', or a folder with tokenizer.json",
     )
+    p.add_argument(
+        "--workers", type=int, default=1, metavar="N", help="episodes computed in parallel (default 1; same targets)"
+    )
     p.set_defaults(run=run)
 
 
@@ -51,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = PrefixConfig(sigma=args.sigma)
         tok = load_tokenizer(args.tokenizer)
-        report = label_prefix(args.dataset, tok.tokens, dataclasses.asdict(tok.info), cfg)
+        report = label_prefix(args.dataset, tok.tokens, dataclasses.asdict(tok.info), cfg, workers=args.workers)
     except (DatasetError, TextError, LockedError, MetaError) as err:
         return fail(str(err))
     except ValueError as err:

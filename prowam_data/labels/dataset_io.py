@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,21 +31,16 @@ class DatasetError(ValueError):
 
 
 @dataclass
-class EpisodeTable:
-    """The frames of a dataset in index order, split into episodes."""
+class DatasetInfo:
+    """What labeling needs of a dataset before reading any frame (meta/ only)."""
 
     root: Path
     repo_id: str
     fps: int
     features: dict[str, dict[str, Any]]
-    columns: dict[str, np.ndarray]  # key -> (N, ...) in global index order
-    episode_index: np.ndarray  # int64 (N,)
-    bounds: list[tuple[int, int, int]]  # (episode_index, start, stop) in row order
-    tasks: dict[int, str]  # episode -> its first frame's task text
-
-    def episode(self, key: str, k: int) -> np.ndarray:
-        _, start, stop = self.bounds[k]
-        return self.columns[key][start:stop]
+    total_frames: int
+    task_names: dict[int, str]  # task_index -> text
+    data_files: list[Path]  # in the order LeRobot's modify_features walks them (sorted)
 
     def names(self, key: str) -> list[str]:
         names = self.features[key].get("names")
@@ -52,6 +48,25 @@ class EpisodeTable:
             names = next(iter(names.values()), None)
         shape = self.features[key]["shape"]
         return list(names) if names else [f"{key}_{i}" for i in range(int(np.prod(shape)))]
+
+
+@dataclass
+class EpisodeRows:
+    """One episode's frames: the requested numeric columns and where its rows sit.
+
+    ``start`` counts rows over the data files in :attr:`DatasetInfo.data_files` order,
+    the order in which ``write_features`` takes the label values.
+    """
+
+    episode_index: int
+    start: int
+    task: str
+    columns: dict[str, np.ndarray]  # key -> (T,) for one-value features, else (T, D); float64
+    frames: int
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.frames
 
 
 def require_dataset(root: Path) -> None:
@@ -69,26 +84,90 @@ def open_dataset(root: Path):  # noqa: ANN201 - LeRobotDataset
         raise DatasetError(f"{root}: cannot open as a LeRobot dataset ({type(err).__name__}: {err})") from err
 
 
-def read_table(root: Path, keys: list[str]) -> EpisodeTable:
-    """Numeric columns ``keys`` (those present) of every frame, with episode bounds and tasks."""
-    ds = open_dataset(root)
-    features = dict(ds.meta.features)
-    present = [k for k in keys if k in features]
-    hf = ds.hf_dataset.with_format(None)
-    ep = np.asarray(hf["episode_index"], dtype=np.int64)
-    order = np.argsort(np.asarray(hf["index"], dtype=np.int64), kind="stable")
-    ep = ep[order]
-    columns = {k: np.asarray(hf[k], dtype=np.float64)[order] for k in present}
-    task_index = np.asarray(hf["task_index"], dtype=np.int64)[order]
-    task_names = {int(i): str(t) for t, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"], strict=True)}
-    bounds: list[tuple[int, int, int]] = []
-    start = 0
-    for i in range(1, len(ep) + 1):
-        if i == len(ep) or ep[i] != ep[start]:
-            bounds.append((int(ep[start]), start, i))
-            start = i
-    tasks = {e: task_names[int(task_index[s])] for e, s, _ in bounds}
-    return EpisodeTable(root, ds.repo_id, int(ds.meta.fps), features, columns, ep, bounds, tasks)
+def read_info(root: Path) -> DatasetInfo:
+    """meta/info.json, the task names and the list of data files; no frame is read."""
+    import pandas as pd
+
+    root = Path(root)
+    require_dataset(root)
+    try:
+        info = info_json(root)
+        tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
+        task_names = {int(i): str(t) for t, i in zip(tasks.index, tasks["task_index"], strict=True)}
+        features, fps, total = dict(info["features"]), int(info["fps"]), int(info["total_frames"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise DatasetError(f"{root}: cannot open as a LeRobot dataset ({type(err).__name__}: {err})") from err
+    files = sorted((root / "data").glob("*/*.parquet"))
+    if total and not files:
+        raise DatasetError(f"{root}: cannot open as a LeRobot dataset (no data/*/*.parquet for {total} frames)")
+    return DatasetInfo(root, repo_id_of(root), fps, features, total, task_names, files)
+
+
+def _numeric(column: Any) -> np.ndarray:
+    """An arrow column of floats or of fixed-length float lists -> (N,) or (N, D) float64."""
+    import pyarrow as pa
+
+    if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
+        n = len(column)
+        flat = column.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+        return flat.reshape(n, -1) if n else flat.reshape(0, 0)
+    return column.to_numpy(zero_copy_only=False).astype(np.float64)
+
+
+def iter_episodes(info: DatasetInfo, keys: list[str], batch_rows: int = 1 << 16) -> Iterator[EpisodeRows]:
+    """Episodes in row order, reading only ``keys`` (those present) plus the index columns.
+
+    Streams: one batch of at most ``batch_rows`` rows of one file is held at a time,
+    plus the rows of the episode being collected (an episode may span batches and files).
+    """
+    import pyarrow.parquet as pq
+
+    present = [k for k in keys if k in info.features]
+    wanted = [*present, "episode_index", "task_index"]
+    pending: dict[str, list[np.ndarray]] = {}
+    current: tuple[int, int, int] | None = None  # (episode, start row, task_index)
+    seen: set[int] = set()
+    row = 0
+
+    def flush() -> EpisodeRows:
+        assert current is not None
+        ep, start, task_index = current
+        if ep in seen:
+            raise DatasetError(f"{info.root}: episode {ep} is split over non-adjacent rows of the data files")
+        seen.add(ep)
+        cols = {k: np.concatenate(pending[k]) for k in present}
+        task = info.task_names.get(task_index)
+        if task is None:
+            raise DatasetError(f"{info.root}: episode {ep} has task_index {task_index}, not in meta/tasks.parquet")
+        return EpisodeRows(ep, start, task, cols, row - start)
+
+    for path in info.data_files:
+        try:
+            batches = pq.ParquetFile(path).iter_batches(batch_size=batch_rows, columns=wanted)
+        except (OSError, ValueError) as err:
+            raise DatasetError(f"{path}: unreadable data file ({type(err).__name__}: {err})") from err
+        for batch in batches:
+            ep_col = batch.column("episode_index").to_numpy(zero_copy_only=False).astype(np.int64)
+            task_col = batch.column("task_index").to_numpy(zero_copy_only=False).astype(np.int64)
+            values = {k: _numeric(batch.column(k)) for k in present}
+            cuts = np.flatnonzero(np.diff(ep_col)) + 1
+            for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(ep_col)], strict=True):
+                if hi <= lo:
+                    continue
+                ep = int(ep_col[lo])
+                if current is not None and current[0] != ep:
+                    yield flush()
+                    current = None
+                if current is None:
+                    current = (ep, row, int(task_col[lo]))
+                    pending = {k: [] for k in present}
+                for k in present:
+                    pending[k].append(values[k][lo:hi])
+                row += int(hi - lo)
+    if current is not None:
+        yield flush()
+    if row != info.total_frames:
+        raise DatasetError(f"{info.root}: the data files hold {row} frames, meta/info.json says {info.total_frames}")
 
 
 def write_features(

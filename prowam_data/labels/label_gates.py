@@ -3,6 +3,11 @@
 Works on any LeRobot v3 dataset: the robot, the state key, the joint names and the
 gripper key come from the label config (or CLI flags), falling back to what
 ``prowam ingest`` recorded in ``meta/prowam.json``.
+
+Large datasets: the data files are streamed (only the state and gripper columns,
+one batch at a time) and episodes are labeled by ``workers`` processes, each with
+its own Pinocchio ``Data``; results are collected in episode order, so the labels
+do not depend on ``workers``.
 """
 
 from __future__ import annotations
@@ -32,14 +37,17 @@ from prowam_data.kinematics import KinematicsError, Robot, base_pose, ee_positio
 from prowam_data.labels.config import ArmSpec, LabelConfig
 from prowam_data.labels.dataset_io import (
     DatasetError,
-    EpisodeTable,
+    DatasetInfo,
+    EpisodeRows,
     feature_info,
-    read_table,
+    iter_episodes,
+    read_info,
     require_dataset,
     write_features,
 )
 from prowam_data.labels.gates import EpisodeLabels, label_episode, perturb
 from prowam_data.labels.timeline import plot_timeline
+from prowam_data.labels.workers import map_ordered
 from prowam_data.meta import read_prowam_meta
 
 logger = logging.getLogger(__name__)
@@ -101,7 +109,7 @@ def _robot_config(cfg: LabelConfig, root: Path) -> LabelConfig:
     return dataclasses.replace(cfg, robot=robot)
 
 
-def resolve_arms(cfg: LabelConfig, table: EpisodeTable) -> list[Arm]:
+def resolve_arms(cfg: LabelConfig, table: DatasetInfo) -> list[Arm]:
     state_key = cfg.robot.state_key
     if state_key not in table.features:
         raise DatasetError(
@@ -143,15 +151,97 @@ def resolve_arms(cfg: LabelConfig, table: EpisodeTable) -> list[Arm]:
     return arms
 
 
-def label_gates(root: Path, cfg: LabelConfig, plots_dir: Path | None = None, progress: bool = False) -> GateReport:
-    """Label every episode of ``root`` and write the ``prowam.*`` gate features into it."""
+@dataclass
+class _EpisodeResult:
+    pos: np.ndarray  # (T, A, 3) EE positions
+    speed: np.ndarray  # (T, A)
+    labels: EpisodeLabels
+    summary: EpisodeSummary
+
+
+@dataclass
+class _GateWorker:
+    """What one process needs to label episodes: the config, the arms and one Data per arm."""
+
+    cfg: LabelConfig
+    fps: int
+    plots_dir: Path | None
+    arms: list[Arm]
+    datas: list[Any]
+    gripper_present: bool
+
+
+_WORKER: _GateWorker | None = None
+
+
+def _init_worker(cfg: LabelConfig, info: DatasetInfo, plots_dir: Path | None) -> None:
+    global _WORKER
+    arms = resolve_arms(cfg, info)
+    _WORKER = _GateWorker(
+        cfg=cfg,
+        fps=info.fps,
+        plots_dir=plots_dir,
+        arms=arms,
+        datas=[arm.robot.model.createData() for arm in arms],  # one Data per arm, this worker only
+        gripper_present=cfg.robot.gripper_key in info.features and any(a.gripper_col is not None for a in arms),
+    )
+
+
+def _label_one(rows: EpisodeRows) -> _EpisodeResult:
+    """FK, anchors and gate target of one episode (in whichever process runs it)."""
+    w = _WORKER
+    assert w is not None, "_init_worker runs first"
+    cfg, arms, t = w.cfg, w.arms, rows.frames
+    gates = cfg.gates_for(rows.task)
+    state = rows.columns[cfg.robot.state_key]
+    state_valid = np.isfinite(state).all(axis=1)
+    pos = np.stack(
+        [
+            ee_positions(a.robot, a.robot.q_from_state(state, a.q_index), a.base, d)
+            for a, d in zip(arms, w.datas, strict=True)
+        ],
+        axis=1,
+    )  # (T, A, 3)
+    speed = np.stack([ee_speeds(pos[:, i], w.fps) for i in range(len(arms))], axis=1)  # (T, A)
+    gripper = None
+    if w.gripper_present:
+        g = rows.columns[cfg.robot.gripper_key].reshape(t, -1)  # (T, G)
+        gripper = np.stack(
+            [g[:, a.gripper_col] if a.gripper_col is not None else np.full(t, np.nan) for a in arms],
+            axis=1,
+        )  # (T, A)
+    labels = label_episode(gripper, pos[:, :, 2], speed, state_valid, gates)
+    summary = _summarize(rows.episode_index, rows.task, labels)
+    if w.plots_dir is not None:
+        summary.plot = str(
+            plot_timeline(
+                w.plots_dir / f"episode_{rows.episode_index:06d}.png",
+                f"episode {rows.episode_index}: {rows.task}",
+                w.fps,
+                labels,
+                gripper,
+                pos[:, :, 2],
+                speed,
+                gates.height_band_m,
+            )
+        )
+    return _EpisodeResult(pos, speed, labels, summary)
+
+
+def label_gates(
+    root: Path, cfg: LabelConfig, plots_dir: Path | None = None, progress: bool = False, workers: int = 1
+) -> GateReport:
+    """Label every episode of ``root`` and write the ``prowam.*`` gate features into it.
+
+    ``workers`` processes label episodes in parallel; the result is the same for any number.
+    """
     root = Path(root)
     require_dataset(root)
     with exclusive_lock(root):
         cfg = _robot_config(cfg, root)
-        table = read_table(root, [cfg.robot.state_key, cfg.robot.gripper_key])
-        arms = resolve_arms(cfg, table)
-        n, n_arms = len(table.episode_index), len(arms)
+        info = read_info(root)
+        arms = resolve_arms(cfg, info)  # here first: a bad robot or state fails before any work
+        n, n_arms = info.total_frames, len(arms)
         cols: dict[str, np.ndarray] = {
             EE_POS: np.full((n, 3 * n_arms), np.nan, dtype=np.float32),
             EE_SPEED: np.full((n, n_arms), np.nan, dtype=np.float32),
@@ -161,48 +251,17 @@ def label_gates(root: Path, cfg: LabelConfig, plots_dir: Path | None = None, pro
             GATE_VALID: np.zeros((n, 1), dtype=np.float32),
         }
         report = GateReport()
-        datas = [arm.robot.model.createData() for arm in arms]  # one Data per arm, this worker only
         per_task: dict[str, dict[str, Any]] = {}
-        for k, (ep, start, stop) in enumerate(
-            tqdm(table.bounds, desc="Labeling", unit="episode", disable=not progress)
-        ):
-            task = table.tasks[ep]
-            gates = cfg.gates_for(task)
-            per_task.setdefault(task, dataclasses.asdict(gates))
-            state = table.episode(cfg.robot.state_key, k)
-            state_valid = np.isfinite(state).all(axis=1)
-            pos = np.stack(
-                [
-                    ee_positions(a.robot, a.robot.q_from_state(state, a.q_index), a.base, d)
-                    for a, d in zip(arms, datas, strict=True)
-                ],
-                axis=1,
-            )  # (T, A, 3)
-            speed = np.stack([ee_speeds(pos[:, i], table.fps) for i in range(n_arms)], axis=1)  # (T, A)
-            gripper = None
-            if cfg.robot.gripper_key in table.columns and any(a.gripper_col is not None for a in arms):
-                g = table.episode(cfg.robot.gripper_key, k).reshape(stop - start, -1)
-                gripper = np.stack(
-                    [g[:, a.gripper_col] if a.gripper_col is not None else np.full(stop - start, np.nan) for a in arms],
-                    axis=1,
-                )
-            labels = label_episode(gripper, pos[:, :, 2], speed, state_valid, gates)
-            _store(cols, start, stop, pos, speed, labels)
-            summary = _summarize(ep, task, labels)
-            if plots_dir is not None:
-                summary.plot = str(
-                    plot_timeline(
-                        plots_dir / f"episode_{ep:06d}.png",
-                        f"episode {ep}: {task}",
-                        table.fps,
-                        labels,
-                        gripper,
-                        pos[:, :, 2],
-                        speed,
-                        gates.height_band_m,
-                    )
-                )
-            report.episodes.append(summary)
+        episodes = iter_episodes(info, [cfg.robot.state_key, cfg.robot.gripper_key])
+        bar = tqdm(total=n, desc="Labeling", unit="frame", disable=not progress)
+        try:
+            for rows, res in map_ordered(_label_one, episodes, workers, _init_worker, (cfg, info, plots_dir)):
+                per_task.setdefault(rows.task, dataclasses.asdict(cfg.gates_for(rows.task)))
+                _store(cols, rows.start, rows.stop, res.pos, res.speed, res.labels)
+                report.episodes.append(res.summary)
+                bar.update(rows.frames)
+        finally:
+            bar.close()
         if cfg.gates.perturb_fraction > 0:
             y, flipped = perturb(
                 cols[GATE_TARGET][:, 0], cols[GATE_VALID][:, 0] > 0, cfg.gates.perturb_fraction, cfg.gates.perturb_seed

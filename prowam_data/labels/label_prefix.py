@@ -1,4 +1,9 @@
-"""``prowam label-prefix``: write progress time and prefix soft targets into a dataset."""
+"""``prowam label-prefix``: write progress time and prefix soft targets into a dataset.
+
+Only the ``episode_index`` and ``task_index`` columns are read, file by file; the
+targets of each episode are computed by ``workers`` processes and collected in
+episode order (the same result for any number of workers).
+"""
 
 from __future__ import annotations
 
@@ -13,8 +18,9 @@ import numpy as np
 from prowam_data import __version__
 from prowam_data.constants import PREFIX_MASK, PREFIX_TARGET, PROGRESS_TIME
 from prowam_data.fsutil import exclusive_lock
-from prowam_data.labels.dataset_io import feature_info, read_table, write_features
+from prowam_data.labels.dataset_io import feature_info, iter_episodes, read_info, write_features
 from prowam_data.labels.prefix import PrefixConfig, prefix_targets, progress_time
+from prowam_data.labels.workers import map_ordered
 
 META_KEY = "label_prefix"
 
@@ -27,30 +33,49 @@ class PrefixReport:
     tokens: dict[str, list[str]]  # task -> its tokens
 
 
+_WIDTH_SIGMA: tuple[int, float] = (0, 1.0)  # this worker's (width, sigma)
+
+
+def _init_worker(width: int, sigma: float) -> None:
+    global _WIDTH_SIGMA
+    _WIDTH_SIGMA = (width, sigma)
+
+
+def _targets(frames_tokens: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(r (T,), y (T, width), mask (width,)) of one episode of T frames and an M-token task."""
+    frames, m = frames_tokens
+    width, sigma = _WIDTH_SIGMA
+    y, mask = prefix_targets(frames, m, sigma, width)
+    return progress_time(frames), y, mask
+
+
 def label_prefix(
     root: Path,
     tokenize: Callable[[str], list[str]],
     tokenizer_info: dict[str, Any],
     cfg: PrefixConfig | None = None,
+    workers: int = 1,
 ) -> PrefixReport:
     """Compute r_t, y_{t,j} and the prefix mask for every frame and write them into ``root``."""
     root = Path(root)
     cfg = cfg or PrefixConfig()
     with exclusive_lock(root):
-        table = read_table(root, [])
-        tokens = {task: tokenize(task) for task in sorted(set(table.tasks.values()))}
+        info = read_info(root)
+        bounds = [(e.start, e.stop, e.task) for e in iter_episodes(info, [])]  # (start, stop, task) per episode
+        tokens = {task: tokenize(task) for task in sorted({task for _, _, task in bounds})}
         empty = [t for t, tok in tokens.items() if not tok]
         if empty:
             raise ValueError(f"{root}: task {empty[0]!r} has no tokens")
         width = max(len(t) for t in tokens.values())
-        n = len(table.episode_index)
+        n = info.total_frames
         r = np.zeros((n, 1), dtype=np.float32)
         y = np.zeros((n, width), dtype=np.float32)
         mask = np.zeros((n, width), dtype=np.float32)
-        for ep, start, stop in table.bounds:
-            m = len(tokens[table.tasks[ep]])
-            r[start:stop, 0] = progress_time(stop - start)
-            y[start:stop], mask[start:stop] = prefix_targets(stop - start, m, cfg.sigma, width)
+        jobs = ((stop - start, len(tokens[task])) for start, stop, task in bounds)
+        for (start, stop, _), (_, res) in zip(
+            bounds, map_ordered(_targets, jobs, workers, _init_worker, (width, cfg.sigma)), strict=True
+        ):
+            r[start:stop, 0], y[start:stop], mask[start:stop] = res
         positions = [f"j{j}" for j in range(1, width + 1)]
         provenance = {
             "prowam_version": __version__,
@@ -69,4 +94,4 @@ def label_prefix(
             META_KEY,
             provenance,
         )
-    return PrefixReport(len(table.bounds), n, width, tokens)
+    return PrefixReport(len(bounds), n, width, tokens)
