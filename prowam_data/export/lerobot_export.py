@@ -3,6 +3,13 @@
 Everything goes through LeRobot's own writer (``LeRobotDataset.create``,
 ``add_frame``, ``save_episode``, ``finalize``) with video features encoded as the
 frames arrive (``streaming_encoding=True``: no PNG round trip).
+
+LeRobot's streaming encoder is built for live recording: when its per-camera queue
+stays full for 0.1 s (the encoder is slower than the camera) it drops the frame and
+logs a warning, and the video ends up shorter than the parquet data. A log is not a
+camera: here a full queue makes the reader wait instead (:func:`_wait_when_full`),
+which also bounds memory to ``ENCODER_QUEUE_FRAMES`` images per camera, and every
+video's frame count is checked against the episode's after ``finalize()``.
 """
 
 from __future__ import annotations
@@ -10,16 +17,20 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import queue
+import types
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from prowam_data.export.episode import Episode
+from prowam_data.export.episode import Episode, EpisodeError
 from prowam_data.mapping import Mapping
 
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config per video otherwise
+
+ENCODER_QUEUE_FRAMES = 30  # images buffered per camera ahead of the encoder (LeRobot's default)
 
 
 def episode_features(mapping: Mapping, episode: Episode, first: dict[str, np.ndarray]) -> dict[str, dict[str, Any]]:
@@ -35,6 +46,44 @@ def episode_features(mapping: Mapping, episode: Episode, first: dict[str, np.nda
                 "names": ["height", "width", "channels"],
             }
     return feats
+
+
+def _wait_when_full(encoder: Any) -> None:
+    """Make a LeRobot ``StreamingVideoEncoder`` block on a full queue instead of dropping the frame."""
+    for name in ("_frame_queues", "_threads", "_result_queues"):
+        if not hasattr(encoder, name):  # pragma: no cover - guards a LeRobot upgrade
+            raise RuntimeError(f"LeRobot's StreamingVideoEncoder has no {name}; check _wait_when_full")
+
+    def feed_frame(self: Any, video_key: str, image: np.ndarray) -> None:
+        frame = image.copy()  # as LeRobot's own feed_frame: callers may reuse the buffer
+        while True:
+            thread = self._threads[video_key]
+            if not thread.is_alive():
+                with contextlib.suppress(queue.Empty):
+                    status, msg = self._result_queues[video_key].get_nowait()
+                    if status == "error":
+                        raise RuntimeError(f"encoder thread for {video_key} crashed: {msg}")
+                raise RuntimeError(f"encoder thread for {video_key} is not alive")
+            try:
+                self._frame_queues[video_key].put(frame, timeout=1.0)
+                return
+            except queue.Full:
+                continue  # the encoder is behind: wait for it (a reader can), never drop
+
+    encoder.feed_frame = types.MethodType(feed_frame, encoder)
+
+
+def _check_video_lengths(root: Path, features: dict[str, dict[str, Any]], frames: int) -> None:
+    import av
+
+    for key, feat in features.items():
+        if feat["dtype"] != "video":
+            continue
+        for path in sorted((root / "videos" / key).rglob("*.mp4")):
+            with av.open(str(path)) as container:
+                n = container.streams.video[0].frames or sum(1 for p in container.demux(video=0) if p.size)
+            if n != frames:
+                raise EpisodeError(f"video {key}: the encoder wrote {n} of {frames} frames ({path.name})")
 
 
 def write_episode_dataset(
@@ -63,7 +112,10 @@ def write_episode_dataset(
         use_videos=True,
         rgb_encoder=encoder,
         streaming_encoding=True,
+        encoder_queue_maxsize=ENCODER_QUEUE_FRAMES,
     )
+    if ds.writer._streaming_encoder is not None:
+        _wait_when_full(ds.writer._streaming_encoder)
     try:
         for frame in itertools.chain([first], frames):
             ds.add_frame({**frame, "task": episode.task})
@@ -74,4 +126,5 @@ def write_episode_dataset(
             ds.finalize()
         raise
     ds.finalize()
+    _check_video_lengths(root, features, episode.num_frames)
     return features
