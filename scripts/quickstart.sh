@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# The main job end to end on the committed sample data (nothing to invent):
-# ingest the MCAP sample into runs/sample/dataset, label it (interaction-anchor gate
-# targets, instruction-prefix targets), then show what was written.
-# Then stage 1: train the SS-DTPE progress encoder (CPU preset, about 3 minutes) and
-# evaluate it on the held-out episodes. Stage 2 (the WAM) joins here when it is built.
+# The main job end to end on the committed sample data (nothing to invent), about 15
+# minutes on 2 CPU cores:
+#   ingest the MCAP sample into runs/sample/dataset, label it (interaction-anchor gate
+#   targets, instruction-prefix targets) and show what was written;
+#   stage 1: train the SS-DTPE progress encoder (CPU preset) and evaluate it;
+#   stage 2: train the joint WAM with HPIM on the frozen SS-DTPE (CPU preset), evaluate it
+#   offline on the held-out episodes and closed loop in the sample task's gymnasium env;
+#   print one table of the figures.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 prowam=".venv/bin/prowam"
@@ -13,6 +16,10 @@ out="runs/sample/dataset"
 "$prowam" label-gates "$out" --config sample_data/labels.toml --plots runs/sample/gate_plots
 "$prowam" label-prefix "$out"
 "$prowam" inspect "$out"
-rm -rf runs/sample/progress
+rm -rf runs/sample/progress runs/sample/wam
 "$prowam" train "$out" --stage progress --out runs/sample/progress
 "$prowam" eval runs/sample/progress "$out" --stage progress
+"$prowam" train "$out" --stage wam --progress runs/sample/progress --out runs/sample/wam
+"$prowam" eval runs/sample/wam "$out" --stage wam
+"$prowam" eval runs/sample/wam --env prowam/PickPlace-v0 --episodes 3 --seed 1000 --video runs/sample/rollout.mp4
+.venv/bin/python scripts/summarize_run.py runs/sample

@@ -176,3 +176,9 @@ def test_bad_inputs_fail_with_one_line(
     assert main(["train", str(root), "--stage", "wam", "--progress", str(tmp_path), "--out", str(tmp_path / "d")]) == 1
     assert "no checkpoint" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "nothing"), "--env", "prowam/PickPlace-v0"]) == 2
+
+
+def test_the_cpu_config_file_is_the_default() -> None:
+    from prowam_model.train_wam import load_wam_config
+
+    assert load_wam_config(REPO / "configs" / "wam_cpu.toml") == load_wam_config(None)
