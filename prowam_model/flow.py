@@ -9,6 +9,7 @@ sigma in [0, 1] (the scheduler works in timesteps = 1000 sigma) and adds the mas
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -69,11 +70,23 @@ class RectifiedFlow:
         return WanContinuousFlowMatchScheduler.step(velocity, delta, x)
 
 
-def masked_mse(pred: Tensor, target: Tensor, keep: Tensor) -> Tensor:
-    """Mean squared error over the kept positions: pred/target (B, N, C), keep bool (B, N).
+MaskedMean = Callable[[Tensor, Tensor], Tensor]  # (values, keep) -> mean of values where keep
 
-    The mean is over kept elements, so padded chunk steps past an episode's end add nothing.
+
+def local_masked_mean(values: Tensor, keep: Tensor) -> Tensor:
+    """Mean of ``values`` where ``keep`` (same shape); 0 when nothing is kept."""
+    k = keep.to(values.dtype)
+    return (values * k).sum() / k.sum().clamp(min=1.0)
+
+
+def squared_error(pred: Tensor, target: Tensor) -> Tensor:
+    """Per-token squared error averaged over channels: (B, N, C) -> (B, N)."""
+    return ((pred - target) ** 2).mean(-1)
+
+
+def masked_mse(pred: Tensor, target: Tensor, keep: Tensor) -> Tensor:
+    """Mean squared error over the kept tokens: pred/target (B, N, C), keep bool (B, N).
+
+    Padded chunk steps past an episode's end add nothing.
     """
-    err = ((pred - target) ** 2).mean(-1)  # (B, N)
-    keep = keep.to(err.dtype)
-    return (err * keep).sum() / keep.sum().clamp(min=1.0)
+    return local_masked_mean(squared_error(pred, target), keep)

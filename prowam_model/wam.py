@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from prowam_model.flow import FlowConfig, RectifiedFlow, masked_mse
+from prowam_model.flow import FlowConfig, MaskedMean, RectifiedFlow, local_masked_mean, squared_error
 from prowam_model.hpim import HPIM, HPIMConfig, modulation_bias
 from prowam_model.mot import Layout, MoT, joint_mask
 
@@ -162,6 +162,19 @@ class WAMBatch:
 
     def to(self, device: torch.device) -> WAMBatch:
         return WAMBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+
+@dataclass
+class FlowNoise:
+    """Flow times (B,) and Gaussian noise of both streams for one training batch."""
+
+    sigma_v: Tensor  # (B,)
+    sigma_a: Tensor  # (B,)
+    eps_v: Tensor  # (B, F, C)
+    eps_a: Tensor  # (B, H_a, A)
+
+    def rows(self, index: slice) -> FlowNoise:
+        return FlowNoise(self.sigma_v[index], self.sigma_a[index], self.eps_v[index], self.eps_a[index])
 
 
 @dataclass
@@ -341,8 +354,29 @@ class JointWAM(nn.Module):
 
     # -- training -----------------------------------------------------------------------------
 
-    def forward(self, batch: WAMBatch, generator: torch.Generator | None = None) -> WAMOutput:
-        """L_act + lambda_vid L_vid + lambda_gate L_gate on one batch of frames."""
+    def draw_noise(self, batch: int, action_dim: int, device: torch.device, generator: torch.Generator | None = None):
+        """Flow times and noise of ``batch`` rows (a trainer draws the global batch's and slices it per rank)."""
+        f = self.cfg.future_frames * self.tokens_per_frame
+        return FlowNoise(
+            sigma_v=self.flow.sample_sigma(batch, device, generator),
+            sigma_a=self.flow.sample_sigma(batch, device, generator),
+            eps_v=torch.randn(batch, f, self.latents.channels, device=device, generator=generator),
+            eps_a=torch.randn(batch, self.cfg.action_horizon, action_dim, device=device, generator=generator),
+        )
+
+    def forward(
+        self,
+        batch: WAMBatch,
+        generator: torch.Generator | None = None,
+        noise: FlowNoise | None = None,
+        masked_mean: MaskedMean = local_masked_mean,
+    ) -> WAMOutput:
+        """L_act + lambda_vid L_vid + lambda_gate L_gate on one batch of frames.
+
+        ``noise`` (default: drawn from ``generator``) fixes the flow times and noise;
+        ``masked_mean(values, keep)`` averages every loss over the kept frames (a trainer on
+        several processes passes the global-batch mean).
+        """
         b, dev = batch.image.shape[0], batch.image.device
         cur = self.latents.encode(batch.image[:, None])[:, 0]  # (B, S, C)
         fut = self.latents.encode(batch.future_images)  # (B, N_f, S, C)
@@ -354,20 +388,18 @@ class JointWAM(nn.Module):
         allowed = self.allowed(layout, batch.text_mask)
         context = self.context_tokens(batch, cur, z)
 
-        sigma_v = self.flow.sample_sigma(b, dev, generator)
-        sigma_a = self.flow.sample_sigma(b, dev, generator)
-        eps_v = torch.randn(fut.shape, device=dev, generator=generator)
-        eps_a = torch.randn(batch.actions.shape, device=dev, generator=generator)
+        noise = noise or self.draw_noise(b, batch.actions.shape[-1], dev, generator)
+        sigma_v, sigma_a, eps_v, eps_a = noise.sigma_v, noise.sigma_a, noise.eps_v, noise.eps_a
         noisy_v = self.flow.noise(fut, eps_v, sigma_v)
         noisy_a = self.flow.noise(batch.actions, eps_a, sigma_a)
         v_vid, v_act, _ = self.velocities(context, noisy_v, noisy_a, sigma_v, sigma_a, layout, allowed, z, d)
         parts = {
-            "act": masked_mse(v_act, self.flow.target(batch.actions, eps_a), batch.action_valid),
-            "vid": masked_mse(v_vid, self.flow.target(fut, eps_v), fut_valid),
+            "act": masked_mean(squared_error(v_act, self.flow.target(batch.actions, eps_a)), batch.action_valid),
+            "vid": masked_mean(squared_error(v_vid, self.flow.target(fut, eps_v)), fut_valid),
         }
         loss = parts["act"] + self.cfg.lambda_vid * parts["vid"]
         if logit is not None:
-            parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid)
+            parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid, masked_mean)
             if self.cfg.hpim.gate_supervision:
                 loss = loss + self.cfg.hpim.lambda_gate * parts["gate"]
         return WAMOutput(loss=loss, parts=parts, gate=d, gate_logit=logit)
@@ -400,8 +432,7 @@ class JointWAM(nn.Module):
         return x_a, x_v, d
 
 
-def gate_loss(logit: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+def gate_loss(logit: Tensor, target: Tensor, valid: Tensor, masked_mean: MaskedMean = local_masked_mean) -> Tensor:
     """L_gate: binary cross-entropy of d_t = sigmoid(logit) against y^d over valid frames only (eq:hpim_gate_loss)."""
     bce = F.binary_cross_entropy_with_logits(logit, target.to(logit.dtype), reduction="none")  # (B,)
-    keep = valid.to(bce.dtype)
-    return (bce * keep).sum() / keep.sum().clamp(min=1.0)
+    return masked_mean(bce, valid)
