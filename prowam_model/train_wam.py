@@ -135,8 +135,18 @@ def build_prowam(config: dict[str, Any]) -> ProWAM:
 
 
 def load_wam_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, Any], ProWAM, Path]:
-    """A stage-2 run's config, model (eval mode) and checkpoint path."""
+    """A stage-2 run's config, model (eval mode) and checkpoint path.
+
+    Also opens a ``lerobot-train --policy.type=prowam`` checkpoint (its ``pretrained_model``
+    folder, the checkpoint above it, or the training output folder), converted by
+    ``lerobot_policy_prowam.convert``.
+    """
+    from lerobot_policy_prowam.convert import lerobot_prowam_folder, load_lerobot_prowam
+
     run = Path(run)
+    folder = lerobot_prowam_folder(Path(checkpoint) if checkpoint else run)
+    if folder is not None:
+        return load_lerobot_prowam(folder)
     ckpt = Path(checkpoint) if checkpoint else last_checkpoint(run)
     if ckpt is None:
         raise CheckpointError(f"{run}: no checkpoint (checkpoints/last missing); train first")

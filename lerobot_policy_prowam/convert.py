@@ -1,0 +1,94 @@
+"""A ``lerobot-train --policy.type=prowam`` checkpoint as a stage-2 run: what ``prowam eval`` and
+``prowam_model.policy.ProWAMPolicy`` read (``prowam_model.train_wam.load_wam_run`` calls this).
+
+Accepted paths: the ``pretrained_model`` folder lerobot-train writes, the checkpoint folder above it
+(``checkpoints/000002``), or the training output folder (its ``checkpoints/last``). The model is the
+policy's ``ProWAM`` built by LeRobot's own class (strict weight loading); the state and action
+normalisation come from the saved preprocessor's statistics, the held-out episodes from the stage-1
+split of the frozen SS-DTPE.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from prowam_data.constants import ACTION, OBS_STATE
+from prowam_model.checkpoint import CheckpointError, load_weights
+
+POLICY_TYPE = "prowam"
+
+
+def lerobot_prowam_folder(path: Path) -> Path | None:
+    """The ``pretrained_model`` folder of a LeRobot prowam checkpoint at or under ``path``, else None."""
+    path = Path(path)
+    for folder in (path, path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
+        config = folder / "config.json"
+        if not config.is_file():
+            continue
+        try:
+            kind = json.loads(config.read_text()).get("type")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            return None
+        return folder.resolve() if kind == POLICY_TYPE else None
+    return None
+
+
+def _normaliser(folder: Path) -> dict[str, dict[str, list[float]]]:
+    """mean/std (std + the normaliser's eps, so that x -> (x - mean) / std is LeRobot's) of state and action."""
+    from safetensors.torch import load_file
+
+    pipeline = folder / "policy_preprocessor.json"
+    try:
+        steps = json.loads(pipeline.read_text())["steps"]
+    except (OSError, json.JSONDecodeError, KeyError) as err:
+        raise CheckpointError(f"{pipeline}: unreadable preprocessor ({err})") from err
+    step = next((s for s in steps if s.get("registry_name") == "normalizer_processor"), None)
+    if step is None or "state_file" not in step:
+        raise CheckpointError(f"{pipeline}: no normalizer_processor step with statistics")
+    stats = load_file(folder / step["state_file"])
+    eps = float(step.get("config", {}).get("eps", 1e-8))
+    out = {}
+    for key in (OBS_STATE, ACTION):
+        if f"{key}.mean" not in stats:
+            raise CheckpointError(f"{folder / step['state_file']}: no {key} statistics")
+        out[key] = {"mean": stats[f"{key}.mean"].tolist(), "std": (stats[f"{key}.std"] + eps).tolist()}
+    return out
+
+
+def load_lerobot_prowam(folder: Path) -> tuple[dict[str, Any], Any, Path]:
+    """(stage-2 config dict, ProWAM in eval mode, folder) of a LeRobot prowam ``pretrained_model`` folder."""
+    from lerobot.configs import PreTrainedConfig
+
+    from lerobot_policy_prowam.modeling_prowam import ProWAMPolicy, loading_checkpoint
+
+    folder = Path(folder)
+    try:
+        cfg = PreTrainedConfig.from_pretrained(folder)
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"{folder}: unreadable prowam policy config ({err})") from err
+    with loading_checkpoint():
+        policy = ProWAMPolicy(cfg)
+    load_weights(policy, folder)  # strict: names and shapes
+    norms = _normaliser(folder)
+    p_config = dict(cfg.progress_config)
+    config = {
+        "stage": "wam",
+        "format": "lerobot",
+        "dataset": cfg.dataset_root,
+        "backbone": cfg.backbone,
+        "model": cfg.wam.to_dict(),
+        "fastwam": cfg.fastwam.to_dict(),
+        "action_dim": int(cfg.action_feature.shape[0]),
+        "state_dim": int(cfg.robot_state_feature.shape[0]) if cfg.robot_state_feature else 1,
+        "text_dim": policy.model.progress.encoder.cfg.text_dim,
+        "image_key": cfg.image_key,
+        "progress_checkpoint": cfg.progress_checkpoint,
+        "progress_config": {**p_config, "image_key": cfg.image_key},  # prepare() reads O_t from this camera
+        "state_norm": norms[OBS_STATE],
+        "action_norm": norms[ACTION],
+        "train_episodes": p_config.get("train_episodes", []),
+        "val_episodes": p_config.get("val_episodes", []),  # the stage-1 split (SS-DTPE never saw them)
+    }
+    return config, policy.model.eval(), folder
