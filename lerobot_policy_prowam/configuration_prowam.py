@@ -34,8 +34,8 @@ class ProWAMConfig(PreTrainedConfig):
         image_key: the camera O_t is read from; default the stage-1 run's, else the first
             ``observation.images.*`` feature.
         dataset_root: the labeled dataset whose episodes the frozen SS-DTPE is run over (Z_t, once per
-            episode from t = 0) for training; default the training dataset's root, which
-            ``make_policy`` passes in ``dataset_meta``.
+            episode from t = 0) for training. Set to the training dataset's root when ``make_policy``
+            passes its ``dataset_meta`` (lerobot-train does); read only by a policy built without it.
         n_action_steps: actions executed from one sampled chunk before the WAM samples the next
             (SS-DTPE is still updated at every ``select_action`` call); default H_a / 2.
         inference_seed: seed of the sampling noise after each ``reset()``.

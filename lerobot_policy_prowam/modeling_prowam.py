@@ -17,8 +17,9 @@ same ``prepare`` as stage 2) at its first ``forward`` and looks the frames up by
 global ``index`` (LeRobot's preprocessor keeps ``index``, ``episode_index`` and ``task`` but
 drops other non-observation columns such as ``frame_index`` and ``prowam.gate_*``; when the
 batch still holds ``prowam.gate_target``/``prowam.gate_valid`` those are used). The dataset is
-``config.dataset_root``, else the root of the ``dataset_meta`` that ``make_policy`` passes in
-(``lerobot-train``'s ``--dataset.root``).
+the root of the ``dataset_meta`` that ``make_policy`` passes in (``lerobot-train``'s
+``--dataset.root``), recorded as ``config.dataset_root``; a policy built without dataset
+metadata uses ``config.dataset_root``.
 
 Online (``select_action``, ``lerobot-eval``): as ``prowam_model.policy.ProWAMPolicy``. ``reset()``
 puts SS-DTPE back to Z_{-1} and the start-action token; every call advances SS-DTPE by one tick
@@ -175,11 +176,11 @@ class ProWAMPolicy(PreTrainedPolicy):
             stage1_key = config.progress_config.get("image_key")
             config.image_key = stage1_key if stage1_key in config.image_features else config.camera_key
         config.wam.image_size = tuple(pc.image_size)  # as prowam train --stage wam
-        if dataset_meta is not None and not _LOADING_CHECKPOINT.get():
-            lengths = [int(n) for n in dataset_meta.episodes["length"]]
-            config.wam.mean_episode_length = float(np.mean(lengths))  # t_norm of the time-only source
-            if config.dataset_root is None:
-                config.dataset_root = str(Path(dataset_meta.root).resolve())
+        if dataset_meta is not None:  # training (or fine-tuning) on this dataset: Z_t are computed on it
+            config.dataset_root = str(Path(dataset_meta.root).resolve())
+            if not _LOADING_CHECKPOINT.get():
+                lengths = [int(n) for n in dataset_meta.episodes["length"]]
+                config.wam.mean_episode_length = float(np.mean(lengths))  # t_norm of the time-only source
         self.model = build_prowam_model(config, progress)
         self._cache: FrameCache | None = None
         self._text_encoder: Any = None
