@@ -14,6 +14,7 @@ import dataclasses
 import json
 import logging
 import tomllib
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from prowam_model import distributed as dist
 from prowam_model.checkpoint import (
     CheckpointError,
     last_checkpoint,
@@ -55,8 +57,13 @@ class WAMTrainConfig:
     seed: int = 0
     checkpoint_every: int = 500
     log_every: int = 25
+    # Speed (meant for GPUs): "fp32" | "bf16" (autocast of the forward) | "fp64" (exactness checks, slow).
+    precision: str = "fp32"
+    compile: bool = False  # torch.compile the WAM
 
     def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16", "fp64"):
+            raise ValueError(f"precision = {self.precision!r} must be one of ('fp32', 'bf16', 'fp64')")
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
@@ -183,12 +190,20 @@ def train_wam(
     progress: bool = False,
     stop_after: int | None = None,
 ) -> WAMTrainResult:
-    """Train the WAM + HPIM on ``dataset`` into ``run`` with the frozen SS-DTPE of ``progress_run``."""
+    """Train the WAM + HPIM on ``dataset`` into ``run`` with the frozen SS-DTPE of ``progress_run``.
+
+    Under torchrun every process calls this (it joins and leaves the process group itself);
+    every rank returns the same result.
+    """
     from prowam_data.fsutil import exclusive_lock
 
     run = Path(run)
-    with exclusive_lock(run):
-        return _train(dataset, run, Path(progress_run), model_cfg, train_cfg, device, resume, progress, stop_after)
+    with dist.distributed_run(device), ExitStack() as stack:
+        dist.run_on_main(stack.enter_context, exclusive_lock(run))  # one trainer per run directory
+        return _train(
+            dataset, run, Path(progress_run), model_cfg, train_cfg, dist.device_for(device), resume, progress,
+            stop_after,
+        )  # fmt: skip
 
 
 def prepare(dataset: Path, p_config: dict[str, Any], progress_model: ProgressModel) -> tuple[WAMDataset, TaskText]:
@@ -208,7 +223,7 @@ def _train(
     progress_run: Path,
     model_cfg: WAMConfig,
     train_cfg: WAMTrainConfig,
-    device: str,
+    dev: torch.device,
     resume: bool,
     progress: bool,
     stop_after: int | None,
@@ -216,8 +231,9 @@ def _train(
     from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
-    dev = torch.device(device)
     set_seed(train_cfg.seed)
+    main = dist.is_main()
+    rows = dist.shard_rows(train_cfg.batch_size)  # this rank's block of the global batch
     p_config, progress_model, p_ckpt = load_progress_run(progress_run)
     data, text = prepare(dataset, p_config, progress_model)
     model_cfg = dataclasses.replace(model_cfg, image_size=progress_model.encoder.cfg.image_size)
@@ -238,7 +254,8 @@ def _train(
         progress_dim=pc.hidden,
         progress_tokens=pc.progress_tokens,
     )
-    model = ProWAM(progress_model, wam).to(dev)
+    dtype = torch.float64 if train_cfg.precision == "fp64" else torch.float32
+    model = ProWAM(progress_model, wam).to(dev, dtype)
     opt = torch.optim.AdamW(model.wam.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     config = {
         "stage": "wam",
@@ -259,7 +276,7 @@ def _train(
     }
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(train_cfg))  # type: ignore[arg-type]
     start = 0
-    ckpt = last_checkpoint(run) if resume else None
+    ckpt = dist.run_on_main(_prepare_run, run, resume, config)  # every rank resumes from rank 0's choice
     if ckpt is not None:
         load_weights(model, ckpt)
         model.freeze_progress()
@@ -267,23 +284,28 @@ def _train(
         start = int(loop["step"])
         sched.last_epoch = start
         logger.info("resumed %s at step %d", run, start)
-    elif run.exists() and any(run.iterdir()) and not resume:
-        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    if train_cfg.compile:
+        model.wam.compile()  # in place: parameter names (checkpoints) unchanged
+    wam_ddp = dist.wrap_ddp(model.wam, dev)
+    scale = dist.grad_scale()  # DDP averages over ranks; the shares must be summed
     sampler = FrameSampler(train_eps, train_cfg.batch_size, train_cfg.seed)
     losses: list[dict[str, float]] = []
     end = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
-    bar = tqdm(range(start, end), desc="Training WAM", unit="step", disable=not progress, initial=start,
+    bar = tqdm(range(start, end), desc="Training WAM", unit="step", disable=not (progress and main), initial=start,
                total=train_cfg.steps)  # fmt: skip
     model.train()
-    with (run / "log.jsonl").open("a") as log:
+    action_dim = first.action.shape[1]
+    with (run / "log.jsonl").open("a") if main else nullcontext() as log:
         for step in bar:
-            batch = collate(train_eps, sampler.at(step), model_cfg, text, progress_model, mean_length).to(dev)
+            picks = sampler.at(step)[rows.start : rows.stop]
+            batch = collate(train_eps, picks, model_cfg, text, progress_model, mean_length).to(dev, dtype)
             gen = torch.Generator(device=dev).manual_seed(train_cfg.seed * 1_000_003 + step)
-            out = model.wam(batch, generator=gen)
+            noise = model.wam.draw_noise(train_cfg.batch_size, action_dim, dev, gen)  # the global batch's noise
+            noise = noise.rows(slice(rows.start, rows.stop)).to(dtype)
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=train_cfg.precision == "bf16"):
+                out = wam_ddp(batch, noise=noise, masked_mean=dist.global_masked_mean)
             opt.zero_grad(set_to_none=True)
-            out.loss.backward()
+            (out.loss.float() * scale).backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.wam.parameters(), train_cfg.grad_clip)
             opt.step()
             sched.step()
@@ -294,14 +316,26 @@ def _train(
                     "grad_norm": float(grad_norm),
                     "total": float(out.loss.detach()),
                     **{k: float(v.detach()) for k, v in out.parts.items()},
-                }
+                }  # the global batch's values, the same on every rank
                 losses.append(row)
-                log.write(json.dumps(row) + "\n")
-                log.flush()
+                if log is not None:
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
                 bar.set_postfix(loss=f"{row['total']:.3f}", act=f"{row['act']:.3f}", vid=f"{row['vid']:.3f}")
             if (step + 1) % train_cfg.checkpoint_every == 0 or step + 1 == train_cfg.steps:
-                save_checkpoint(run, step + 1, model, config, opt, {}, {"lr": sched.get_last_lr()[0]})
+                dist.on_main(save_checkpoint, run, step + 1, model, config, opt, {}, {"lr": sched.get_last_lr()[0]})
+    dist.barrier()  # rank 0's last checkpoint is written before any rank returns
     return WAMTrainResult(run, end, losses, train_ids, val_ids)
+
+
+def _prepare_run(run: Path, resume: bool, config: dict[str, Any]) -> Path | None:
+    """Rank 0: the checkpoint to resume from, after refusing a non-empty run without ``resume``."""
+    ckpt = last_checkpoint(run) if resume else None
+    if ckpt is None and not resume and run.exists() and any(run.iterdir()):
+        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    return ckpt
 
 
 def normalizers(config: dict[str, Any]) -> tuple[Normalizer, Normalizer]:

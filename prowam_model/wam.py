@@ -160,8 +160,13 @@ class WAMBatch:
     gate_target: Tensor  # (B,) y^d
     gate_valid: Tensor  # bool (B,)
 
-    def to(self, device: torch.device) -> WAMBatch:
-        return WAMBatch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+    def to(self, device: torch.device, dtype: torch.dtype | None = None) -> WAMBatch:
+        """On ``device``; floating tensors also cast to ``dtype`` when given."""
+
+        def move(x: Tensor) -> Tensor:
+            return x.to(device, dtype) if dtype is not None and x.is_floating_point() else x.to(device)
+
+        return WAMBatch(**{f.name: move(getattr(self, f.name)) for f in fields(self)})
 
 
 @dataclass
@@ -175,6 +180,9 @@ class FlowNoise:
 
     def rows(self, index: slice) -> FlowNoise:
         return FlowNoise(self.sigma_v[index], self.sigma_a[index], self.eps_v[index], self.eps_a[index])
+
+    def to(self, dtype: torch.dtype) -> FlowNoise:
+        return FlowNoise(self.sigma_v.to(dtype), self.sigma_a.to(dtype), self.eps_v.to(dtype), self.eps_a.to(dtype))
 
 
 @dataclass
