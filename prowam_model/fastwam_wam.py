@@ -168,7 +168,9 @@ class FastJointWAM(nn.Module):
 
         The noise seed is drawn from ``generator``; ``record["omega"]`` collects omega of every layer and step.
         """
-        seed = None if generator is None else int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
+        seed = None
+        if generator is not None:
+            seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
         d, _ = self.gate(batch, self.current_tokens(batch.image))
         context, context_mask = self._context(batch)
         out = self.backbone.infer_chunk(
