@@ -4,17 +4,22 @@ Builds a LeRobot dataset (no video) of ``--episodes`` episodes from the sample's
 trajectories (each episode is one sample episode, slightly perturbed), then times
 ``label_gates`` (no plots) and ``label_prefix`` end to end (read, FK, labels, write
 through LeRobot's modify_features), and the FK part alone against a bare Pinocchio
-loop over the same configurations. Prints the figures; a figure printer, not a test.
+loop over the same configurations. Then ``label_gates`` with the PNG timelines
+(the CLI's default) and ``--workers`` 1 and 2 on copies of the dataset, checking that
+both write the same files. Prints the figures; a figure printer, not a test.
 
     .venv/bin/python bench/bench_labels.py                # 100 episodes
-    .venv/bin/python bench/bench_labels.py --episodes 300
+    .venv/bin/python bench/bench_labels.py --episodes 300 --workers 4
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import logging
 import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -38,6 +43,7 @@ from prowam_data.sync import Stream, resample  # noqa: E402
 from prowam_model.text import load_tokenizer  # noqa: E402
 
 FPS = 15
+LABELS = REPO / "sample_data" / "labels.toml"
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)] + ["panda_finger_joint1", "panda_finger_joint2"]
 
 
@@ -94,11 +100,33 @@ def build_dataset(root: Path, episodes: int, base: list[tuple[np.ndarray, np.nda
     return frames
 
 
+def tree_digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def workers_run(src: Path, tmp: Path, workers: int) -> tuple[float, dict[str, str]]:
+    """Seconds of ``prowam label-gates --workers N`` (with timelines) on a copy of ``src``, and what it wrote."""
+    root = tmp / f"w{workers}" / "ds"
+    shutil.copytree(src, root)
+    cmd = [str(Path(sys.executable).parent / "prowam"), "label-gates", str(root), "--config", str(LABELS)]
+    t = time.perf_counter()
+    subprocess.run(
+        [*cmd, "--plots", str(root.parent / "plots"), "--workers", str(workers)], check=True, stdout=subprocess.DEVNULL
+    )
+    dt = time.perf_counter() - t
+    return dt, {**tree_digest(root), **{f"plots/{k}": v for k, v in tree_digest(root.parent / "plots").items()}}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--workers", type=int, default=2, help="compared with 1 (default 2)")
     args = ap.parse_args()
-    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs")
+    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory(prefix="prowam-bench-labels-") as tmp:
         root = Path(tmp) / "ds"
         t = time.perf_counter()
@@ -132,6 +160,17 @@ def main() -> int:
         print(
             f"FK: ee_positions {ours_rate:,.0f} configurations/s, bare pinocchio loop {bare_rate:,.0f} "
             f"configurations/s ({ours_rate / bare_rate:.2f}x), {len(qs)} configurations"
+        )
+        clean = Path(tmp) / "clean"
+        build_dataset(clean, args.episodes, base)
+        t1, d1 = workers_run(clean, Path(tmp), 1)
+        tn, dn = workers_run(clean, Path(tmp), args.workers)
+        print(
+            f"prowam label-gates with timelines (process start included): "
+            f"--workers 1 {t1:.2f} s ({frames / t1:,.0f} frames/s), "
+            f"--workers {args.workers} {tn:.2f} s ({frames / tn:,.0f} frames/s): {t1 / tn:.2f}x "
+            f"(limit {min(args.workers, os.cpu_count() or 1)} cores); "
+            f"{'same' if d1 == dn else 'DIFFERENT'} {len(d1)} files"
         )
     return 0
 

@@ -21,9 +21,11 @@ from prowam_cli._common import EXIT_OK, fail
 from prowam_data.fsutil import LockedError
 from prowam_data.labels import DatasetError, PrefixConfig, label_prefix
 from prowam_data.meta import MetaError
-from prowam_model.text import DEFAULT_TOKENIZER, TextError, load_tokenizer
 
 HELP = "instruction-prefix soft targets for semantic progress alignment"
+# prowam_model.text.DEFAULT_TOKENIZER, spelled out: importing that module loads torch, which
+# every prowam command (and every spawned worker, which imports this CLI again) would pay
+DEFAULT_TOKENIZER = "minilm"
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -52,6 +54,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from prowam_model.text import TextError, load_tokenizer
+
     try:
         cfg = PrefixConfig(sigma=args.sigma)
         tok = load_tokenizer(args.tokenizer)

@@ -158,7 +158,7 @@ def prepare(sources: list[Path], mapping: Mapping, opts: IngestOptions, ex: Exec
     if plan_file.is_file():
         old = json.loads(plan_file.read_text())
         for key, what in (("sources", "inputs"), ("mapping_sha256", "mapping"), ("repo_id", "--repo-id")):
-            if old.get(key) != plan[key]:
+            if old.get(key, plan[key]) != plan[key]:  # (a plan of plain --workers has no repo_id)
                 raise IngestError(
                     f"{work}: an earlier run used other {what}; finish it with the same arguments "
                     "or remove that directory to start over"
