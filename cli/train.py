@@ -3,10 +3,17 @@
 Stage 1 (``--stage progress``) trains the SS-DTPE progress encoder alone on a dataset
 with prefix targets (``prowam label-prefix``). Stage 2 (``--stage wam``) is not built yet.
 
+Several processes train one run under torchrun (gloo on CPU, nccl with --device cuda,
+one GPU per process); the result equals one process with the same batch_size, which
+must be a multiple of the process count. Rank 0 writes the run directory.
+
 Usage examples:
     prowam train runs/sample/dataset --stage progress --out runs/sample/progress
     prowam train ds --stage progress --out run --config configs/progress_paper.toml --device cuda
     prowam train ds --stage progress --out run --resume          # after an interruption
+    torchrun --standalone --nproc_per_node 2 -m prowam_cli train ds --stage progress --out run
+    torchrun --standalone --nproc_per_node 8 -m prowam_cli train ds --stage progress --out run \
+        --config configs/progress_paper.toml --device cuda --precision bf16 --compile
 """
 
 from __future__ import annotations
@@ -38,6 +45,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--steps", type=int, help="override [train] steps")
+    p.add_argument(
+        "--precision",
+        choices=("fp32", "bf16", "fp64"),
+        help="override [train] precision: bf16 autocasts the forward (for GPUs; allowed but slow on CPU), "
+        "fp64 is for exactness checks",
+    )
+    p.add_argument(
+        "--compile", action="store_true", default=None, help="torch.compile the model ([train] compile; for GPUs)"
+    )
     p.set_defaults(run=run)
 
 
@@ -48,13 +64,14 @@ def run(args: argparse.Namespace) -> int:
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
     from prowam_model.data import DataError
+    from prowam_model.distributed import DistributedError, is_main
     from prowam_model.text import TextError
     from prowam_model.train_progress import TrainConfigError, load_config, train_progress
 
     try:
         model_cfg, train_cfg = load_config(args.config)
-        if args.steps:
-            train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
+        overrides = {"steps": args.steps, "precision": args.precision, "compile": args.compile}
+        train_cfg = dataclasses.replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
         result = train_progress(
             args.dataset,
             args.out,
@@ -64,10 +81,21 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             progress=sys.stderr.isatty(),
         )
-    except (TrainConfigError, DataError, DatasetError, TextError, CheckpointError, FileExistsError, LockedError) as err:
+    except (
+        TrainConfigError,
+        DataError,
+        DatasetError,
+        TextError,
+        CheckpointError,
+        FileExistsError,
+        LockedError,
+        DistributedError,
+    ) as err:
         return fail(str(err))
     except ValueError as err:
         return fail(f"{args.config or 'config'}: {err}")
+    if not is_main():  # under torchrun rank 0 alone reports
+        return EXIT_OK
     first, last = result.losses[0], result.losses[-1]
     print(
         f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} "

@@ -5,6 +5,28 @@ AdamW (lr 1e-4, weight decay 1e-2 in the paper), cosine schedule, gradient clipp
 detached, from one window of a batch row to the next), periodic checkpoints and
 ``--resume``. The run directory holds ``config.json`` (everything needed to rebuild
 the model), ``split.json`` (held-out episodes), ``log.jsonl`` and ``checkpoints/``.
+
+Several processes (CPU or GPUs) train one run through torch.distributed::
+
+    torchrun --standalone --nproc_per_node 2 -m prowam_cli train DS --stage progress --out RUN
+
+Each rank takes a contiguous block of the B batch rows (``distributed.shard_rows``; B
+must be a multiple of the process count) and keeps those rows' recurrent states; the
+model runs in DistributedDataParallel. The result equals one process on the same B
+(tests/prowam_model/test_distributed.py): L_sem and L_ord are masked means over the
+global count of valid frames, L_temp's anchors see the candidates of the whole global
+batch (``all_gather_cat``, differentiable), and the loss is multiplied by the world size
+before backward because DDP averages gradients (see ``prowam_model/distributed.py``).
+Rank 0 alone takes the run lock and writes the run files, the log and the checkpoints;
+a checkpoint holds all B rows' states, so a run resumes on any number of processes.
+
+``precision = "bf16"`` autocasts the forward to bfloat16 (weights, optimizer and the
+losses stay float32); it is meant for GPUs and is allowed on CPU, where it is usually
+slower. ``"fp64"`` trains in float64 throughout, for exactness checks: the distributed
+test compares parameters in float64, because float32 rounding noise on parameters
+whose true gradient is 0 (attention key biases) is blown up by Adam to ~1e-5.
+``compile = true`` runs the model through ``torch.compile`` (GPU; on CPU it needs a C++
+compiler and the first steps take minutes).
 """
 
 from __future__ import annotations
@@ -15,22 +37,25 @@ import logging
 import math
 import tomllib
 from collections.abc import Callable
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
+from prowam_model import distributed as dist
 from prowam_model.checkpoint import last_checkpoint, load_training_state, load_weights, save_checkpoint
 from prowam_model.data import EpisodeData, Window, WindowStream, load_episodes, split_episodes, write_split
-from prowam_model.losses import loss_ord, loss_sem, loss_temp, ss_dtpe_loss
+from prowam_model.losses import TempKeys, loss_ord, loss_sem, loss_temp, ss_dtpe_loss
 from prowam_model.ss_dtpe import SSDTPE, ProgressState, SSDTPEConfig
 from prowam_model.text import TextEncoder, load_text_encoder
 
 logger = logging.getLogger(__name__)
 
 PRESETS = ("cpu", "paper")
+PRECISIONS = ("fp32", "bf16", "fp64")
 
 
 class TrainConfigError(ValueError):
@@ -54,11 +79,16 @@ class TrainConfig:
     log_every: int = 10
     image_key: str = ""  # camera feature; "" = the dataset's first camera
     text_encoder: str = "minilm"  # "minilm", a local HF model folder, or "learned"
+    # Speed (meant for GPUs; see the module docstring).
+    precision: str = "fp32"  # "fp32" | "bf16" (autocast of the forward) | "fp64" (exactness checks, slow)
+    compile: bool = False  # torch.compile the model
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "window", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision = {self.precision!r} must be one of {PRECISIONS}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction = {self.val_fraction} must be in (0, 1)")
         if self.warmup_steps >= self.steps:
@@ -89,6 +119,20 @@ def load_config(path: Path | None) -> tuple[SSDTPEConfig, TrainConfig]:
     return model_cfg, train_cfg
 
 
+class ProgressOutputs(NamedTuple):
+    """What the losses read from one window (``ProgressModel.forward``).
+
+    A NamedTuple, not a dataclass: DDP routes the output tensors it finds with
+    ``torch.utils._pytree`` through its backward hook, and pytree does not look inside
+    dataclasses (with ``static_graph`` the gradients would then never be all-reduced).
+    """
+
+    z: Tensor  # (B, W, P, D) progress tokens Z_t
+    logits: Tensor  # (B, W, M) prefix logits
+    s_hat: Tensor  # (B, W) expected prefix position
+    u: Tensor  # (B, W, Dz) temporal embedding
+
+
 class ProgressModel(nn.Module):
     """SS-DTPE plus, for the built-in ``learned`` text fallback, the word-embedding table."""
 
@@ -102,6 +146,31 @@ class ProgressModel(nn.Module):
         if self.text_table is None:
             return features
         return self.text_table(features[..., 0].long())  # (B, M, D_text)
+
+    def forward(
+        self,
+        images: Tensor,
+        prev_action: Tensor,
+        is_first: Tensor,
+        text_features: Tensor,
+        text_mask: Tensor,
+        t_norm: Tensor,
+        prefix_mask: Tensor,
+        state: ProgressState,
+    ) -> tuple[ProgressOutputs, ProgressState]:
+        """Encoder and heads over one window (every parameter use, so that DDP sees them all).
+
+        The heads of switched-off objectives run without gradient (their values are only
+        logged), so their parameters get no gradient, as when the loss skips them.
+        """
+        cfg = self.encoder.cfg
+        tokens = self.text(text_features)  # (B, M, D_text)
+        z, state = self.encoder(images, prev_action, is_first, tokens, text_mask, t_norm, state)  # (B, W, P, D)
+        with nullcontext() if cfg.use_sem or cfg.use_ord else torch.no_grad():
+            logits = self.encoder.prefix_logits(z, tokens, prefix_mask)  # (B, W, M)
+        with nullcontext() if cfg.use_temp else torch.no_grad():
+            u = self.encoder.temporal_embedding(z)  # (B, W, Dz)
+        return ProgressOutputs(z, logits, self.encoder.expected_position(logits), u), state
 
 
 @dataclass
@@ -168,46 +237,80 @@ def state_from_tensors(template: ProgressState, tensors: dict[str, torch.Tensor]
 
 
 def window_losses(
-    model: ProgressModel, cfg: SSDTPEConfig, win: Window, text: TaskText, state: ProgressState, device: torch.device
+    model: nn.Module,
+    cfg: SSDTPEConfig,
+    win: Window,
+    text: TaskText,
+    state: ProgressState,
+    device: torch.device,
+    precision: str = "fp32",
 ) -> tuple[dict[str, torch.Tensor], ProgressState]:
-    """L_sem, L_ord, L_temp and their weighted sum on one window."""
+    """L_sem, L_ord, L_temp and their weighted sum on one window.
+
+    ``model`` is a ProgressModel, possibly inside DDP. Under torch.distributed ``win`` holds
+    this rank's rows, the loss values are those of the global batch on every rank, and
+    the gradients are this rank's share (``distributed.global_masked_mean``); in one
+    process these are the plain masked means.
+    """
     b, w = win.valid.shape
-    tokens, tmask = text.batch(win.tasks)
-    tokens = model.text(tokens.to(device))  # (B, M, D_text)
-    tmask = tmask.to(device)
-    z, state = model.encoder(
-        win.images.to(device),
-        win.prev_action.to(device),
-        win.is_first.to(device),
-        tokens,
-        tmask,
-        win.t_norm.to(device),
-        state,
-    )  # z: (B, W, P, D)
-    logits = model.encoder.prefix_logits(z, tokens, win.prefix_mask.to(device))  # (B, W, M)
+    features, tmask = text.batch(win.tasks)
+    dtype = torch.float64 if precision == "fp64" else torch.float32  # of the weights, inputs and losses
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        out, state = model(
+            win.images.to(device, dtype),
+            win.prev_action.to(device, dtype),
+            win.is_first.to(device),
+            features.to(device, dtype),
+            tmask.to(device),
+            win.t_norm.to(device, dtype),
+            win.prefix_mask.to(device),
+            state,
+        )
+    logits, s_hat, u = out.logits.to(dtype), out.s_hat.to(dtype), out.u.to(dtype)  # losses in fp32 under bf16
     m = logits.shape[-1]
     valid = win.valid.to(device)
+    mean = dist.global_masked_mean
+    frames = (
+        u.reshape(b * w, -1),  # (B*W, Dz)
+        win.episode.to(device)[:, None].expand(b, w).reshape(b * w),
+        win.t.to(device).reshape(b * w),
+        win.r.to(device, dtype).reshape(b * w),
+        valid.reshape(b * w),
+    )
+    keys = TempKeys(*(dist.all_gather_cat(x) for x in frames))  # the global batch's frames, rank order
     parts = {
         "sem": loss_sem(
             logits.reshape(b * w, m),
-            win.prefix_target.to(device).reshape(b * w, m),
+            win.prefix_target.to(device, dtype).reshape(b * w, m),
             win.prefix_mask.to(device)[:, None, :].expand(b, w, m).reshape(b * w, m),
             valid.reshape(b * w),
+            mean=mean,
         ),
-        "ord": loss_ord(model.encoder.expected_position(logits), valid[:, 1:] & valid[:, :-1]),
-        "temp": loss_temp(
-            model.encoder.temporal_embedding(z).reshape(b * w, -1),
-            win.episode.to(device)[:, None].expand(b, w).reshape(b * w),
-            win.t.to(device).reshape(b * w),
-            win.r.to(device).reshape(b * w),
-            valid.reshape(b * w),
-            cfg.tau_c,
-            cfg.delta_neg,
-            cfg.delta_r,
-        ),
+        "ord": loss_ord(s_hat, valid[:, 1:] & valid[:, :-1], mean=mean),
+        "temp": loss_temp(*frames, cfg.tau_c, cfg.delta_neg, cfg.delta_r, keys=keys, mean=mean),
     }
     parts["total"] = ss_dtpe_loss(parts, cfg)
-    return parts, state
+    return parts, (_fp32_state(state) if precision == "bf16" else state)
+
+
+def _map_rows(state: ProgressState, fn: Callable[[Tensor], Tensor]) -> ProgressState:
+    """``fn`` applied to every per-row (batch-first) tensor of ``state`` (all but Z_{-1})."""
+    changes = {}
+    for f in dataclasses.fields(state):
+        value = getattr(state, f.name)
+        if f.name != "z_init" and isinstance(value, Tensor):
+            changes[f.name] = fn(value)
+    return dataclasses.replace(state, **changes)
+
+
+def _fp32_state(state: ProgressState) -> ProgressState:
+    """bf16 autocast leaves bf16 tensors in the state; carry it in fp32 as fp32 training does."""
+    return _map_rows(state, lambda v: v.float() if v.is_floating_point() else v)
+
+
+def _state_for_checkpoint(state: ProgressState) -> dict[str, Tensor]:
+    """The states of all B global rows (gathered from every rank) as named tensors."""
+    return state_tensors(_map_rows(state, lambda v: dist.all_gather_cat(v.detach())))
 
 
 def cosine_schedule(cfg: TrainConfig) -> Callable[[int], float]:
@@ -239,12 +342,28 @@ def train_progress(
     progress: bool = False,
     stop_after: int | None = None,
 ) -> TrainResult:
-    """Train SS-DTPE on ``dataset`` into ``run``; ``stop_after`` ends early (tests of resume)."""
+    """Train SS-DTPE on ``dataset`` into ``run``; ``stop_after`` ends early (tests of resume).
+
+    Under torchrun every process calls this; it joins the process group (and leaves it
+    at the end) itself. Every rank returns the same TrainResult.
+    """
     from prowam_data.fsutil import exclusive_lock
 
     run = Path(run)
-    with exclusive_lock(run):  # one trainer per run directory
-        return _train(dataset, run, model_cfg, train_cfg, device, resume, progress, stop_after)
+    with dist.distributed_run(device), ExitStack() as stack:
+        dist.run_on_main(stack.enter_context, exclusive_lock(run))  # one trainer per run directory
+        return _train(dataset, run, model_cfg, train_cfg, dist.device_for(device), resume, progress, stop_after)
+
+
+def _prepare_run(run: Path, resume: bool, config: dict[str, Any], train_cfg: TrainConfig) -> Path | None:
+    """Rank 0: the checkpoint to resume from, after refusing a non-empty run without ``resume``."""
+    ckpt = last_checkpoint(run) if resume else None
+    if ckpt is None and not resume and run.exists() and any(run.iterdir()):
+        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    write_split(run / "split.json", config["train_episodes"], config["val_episodes"], train_cfg.seed)
+    return ckpt
 
 
 def _train(
@@ -252,7 +371,7 @@ def _train(
     run: Path,
     model_cfg: SSDTPEConfig,
     train_cfg: TrainConfig,
-    device: str,
+    dev: torch.device,
     resume: bool,
     progress: bool,
     stop_after: int | None,
@@ -260,7 +379,8 @@ def _train(
     from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
-    dev = torch.device(device)
+    main = dist.is_main()
+    rows = dist.shard_rows(train_cfg.batch_size)  # this rank's rows of the global batch
     set_seed(train_cfg.seed)
     episodes = load_episodes(dataset, train_cfg.image_key or None, tuple(model_cfg.image_size))
     text_encoder = load_text_encoder(train_cfg.text_encoder)
@@ -269,11 +389,12 @@ def _train(
     train_ids, val_ids = split_episodes([e.episode_index for e in episodes], train_cfg.val_fraction, train_cfg.seed)
     train_eps = [e for e in episodes if e.episode_index in train_ids]
     text = task_text(text_encoder, episodes, dataset)
-    stream = WindowStream(train_eps, train_cfg.batch_size, train_cfg.window, train_cfg.seed)
+    stream = WindowStream(train_eps, train_cfg.batch_size, train_cfg.window, train_cfg.seed, rows=rows)
     model_cfg = dataclasses.replace(model_cfg, mean_episode_length=stream.mean_length)
     action_dim = episodes[0].prev_action.shape[1]
-    model = ProgressModel(model_cfg, action_dim, text.vocab_size).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    dtype = torch.float64 if train_cfg.precision == "fp64" else torch.float32
+    raw = ProgressModel(model_cfg, action_dim, text.vocab_size).to(dev, dtype)  # weights, heads, checkpoints
+    opt = torch.optim.AdamW(raw.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     config = {
         "stage": "progress",
         "dataset": str(Path(dataset).resolve()),
@@ -287,39 +408,38 @@ def _train(
         "val_episodes": val_ids,
     }
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(train_cfg))
-    state = model.encoder.initial_state(train_cfg.batch_size, dev)
+    state = raw.encoder.initial_state(len(rows), dev)
     start = 0
-    ckpt = last_checkpoint(run) if resume else None
+    ckpt = dist.run_on_main(_prepare_run, run, resume, config, train_cfg)  # every rank resumes from this one
     if ckpt is not None:
-        load_weights(model, ckpt)
+        load_weights(raw, ckpt)
         loop, extra = load_training_state(ckpt, opt)  # restores the scheduled lr of that step too
         start = int(loop["step"])
         sched.last_epoch = start
-        state = state_from_tensors(state, extra)
+        state = _map_rows(state_from_tensors(state, extra), lambda v: v[rows.start : rows.stop].contiguous())
         logger.info("resumed %s at step %d", run, start)
-    elif run.exists() and any(run.iterdir()) and not resume:
-        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
-    run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-    write_split(run / "split.json", train_ids, val_ids, train_cfg.seed)
+    if train_cfg.compile:
+        raw.compile()  # in place: parameter names (checkpoints) unchanged
+    model = dist.wrap_ddp(raw, dev, static_graph=True)  # static: heads of switched-off objectives stay unused
+    scale = dist.grad_scale()  # DDP averages over ranks; the shares must be summed
     losses: list[dict[str, float]] = []
     end = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
     bar = tqdm(
         range(start, end),
         desc="Training SS-DTPE",
         unit="step",
-        disable=not progress,
+        disable=not (progress and main),
         initial=start,
         total=train_cfg.steps,
     )
     model.train()
-    with (run / "log.jsonl").open("a") as log:
+    with (run / "log.jsonl").open("a") if main else nullcontext() as log:
         for step in bar:
             win = stream.at(step)
-            parts, state = window_losses(model, model_cfg, win, text, state, dev)
+            parts, state = window_losses(model, model_cfg, win, text, state, dev, train_cfg.precision)
             opt.zero_grad(set_to_none=True)
-            parts["total"].backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+            (parts["total"] * scale).backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(raw.parameters(), train_cfg.grad_clip)
             opt.step()
             sched.step()
             state = state.detach()
@@ -329,13 +449,16 @@ def _train(
                     "lr": sched.get_last_lr()[0],
                     "grad_norm": float(grad_norm),
                     **{k: float(v.detach()) for k, v in parts.items()},
-                }
+                }  # the global batch's values, the same on every rank
                 losses.append(row)
-                log.write(json.dumps(row) + "\n")
-                log.flush()
+                if log is not None:
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
                 bar.set_postfix(loss=f"{row['total']:.3f}", sem=f"{row['sem']:.3f}", temp=f"{row['temp']:.3f}")
             if (step + 1) % train_cfg.checkpoint_every == 0 or step + 1 == train_cfg.steps:
-                save_checkpoint(run, step + 1, model, config, opt, state_tensors(state), {"lr": sched.get_last_lr()[0]})
+                extra = _state_for_checkpoint(state)  # a collective: every rank takes part
+                dist.on_main(save_checkpoint, run, step + 1, raw, config, opt, extra, {"lr": sched.get_last_lr()[0]})
+    dist.barrier()  # rank 0's last checkpoint is written before any rank returns
     return TrainResult(run, end, losses, train_ids, val_ids)
 
 
