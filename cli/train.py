@@ -23,7 +23,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from prowam_cli._common import EXIT_OK, fail, not_built_run
+from prowam_cli._common import EXIT_OK, fail
 
 HELP = "train stage 1 (SS-DTPE progress encoder) or stage 2 (joint WAM with HPIM)"
 
@@ -59,7 +59,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.stage == "wam":
-        return not_built_run("train --stage wam")
+        return run_wam(args)
     from prowam_data.fsutil import LockedError
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
@@ -105,4 +105,49 @@ def run(args: argparse.Namespace) -> int:
         f"train episodes {result.train_episodes}, held out {result.val_episodes}; "
         f"checkpoint {result.run / 'checkpoints' / 'last'}"
     )
+    return EXIT_OK
+
+
+def run_wam(args: argparse.Namespace) -> int:
+    """Stage 2: the joint WAM with HPIM on the frozen SS-DTPE of ``--progress``."""
+    from prowam_data.fsutil import LockedError
+    from prowam_data.labels import DatasetError
+    from prowam_model.checkpoint import CheckpointError
+    from prowam_model.data import DataError
+    from prowam_model.distributed import DistributedError, is_main
+    from prowam_model.text import TextError
+    from prowam_model.train_wam import WAMTrainConfigError, load_wam_config, train_wam
+
+    if args.progress is None:
+        return fail("train --stage wam needs --progress STAGE1_RUN_DIR (a run of `prowam train --stage progress`)")
+    try:
+        model_cfg, train_cfg = load_wam_config(args.config)
+        overrides = {"steps": args.steps, "precision": args.precision, "compile": args.compile}
+        train_cfg = dataclasses.replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
+        result = train_wam(
+            args.dataset,
+            args.out,
+            args.progress,
+            model_cfg,
+            train_cfg,
+            device=args.device,
+            resume=args.resume,
+            progress=sys.stderr.isatty(),
+        )
+    except (WAMTrainConfigError, DataError, DatasetError, TextError, CheckpointError, FileExistsError) as err:
+        return fail(str(err))
+    except (LockedError, DistributedError) as err:
+        return fail(str(err))
+    except ValueError as err:
+        return fail(f"{args.config or 'config'}: {err}")
+    if not is_main():  # under torchrun rank 0 alone reports
+        return EXIT_OK
+    first, last = result.losses[0], result.losses[-1]
+    print(
+        f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} "
+        f"(act {first['act']:.4f} -> {last['act']:.4f}, vid {first['vid']:.4f} -> {last['vid']:.4f}"
+        + (f", gate {first['gate']:.4f} -> {last['gate']:.4f})" if "gate" in last else ")")
+    )
+    print(f"train episodes {result.train_episodes}, held out {result.val_episodes}; "
+          f"checkpoint {result.run / 'checkpoints' / 'last'}")  # fmt: skip
     return EXIT_OK

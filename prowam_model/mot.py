@@ -80,8 +80,9 @@ def joint_mask(layout: Layout, action_sees_future: bool = True, device: torch.de
 def timestep_embedding(sigma: Tensor, dim: int) -> Tensor:
     """Sinusoidal embedding of the flow time sigma in [0, 1] (scaled by 1000, as Wan does): (...,) -> (..., dim)."""
     half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=sigma.device, dtype=torch.float32) / half)
-    args = sigma.float()[..., None] * 1000.0 * freqs  # (..., half)
+    dtype = sigma.dtype if sigma.is_floating_point() else torch.float32
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=sigma.device, dtype=dtype) / half)
+    args = sigma.to(dtype)[..., None] * 1000.0 * freqs  # (..., half)
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
