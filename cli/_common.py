@@ -1,4 +1,4 @@
-"""Small helpers shared by the subcommands: one-line errors and "not built yet"."""
+"""Small helpers shared by the subcommands: exit codes and one-line errors."""
 
 from __future__ import annotations
 
@@ -14,7 +14,3 @@ def fail(message: str) -> int:
     print(f"prowam: error: {' '.join(str(message).split())}", file=sys.stderr)
     return EXIT_FAILED
 
-
-def not_built_run(name: str) -> int:
-    print(f"prowam {name}: not built yet in this version", file=sys.stderr)
-    return EXIT_USAGE

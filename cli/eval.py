@@ -55,8 +55,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _stage_of(run_dir: Path) -> str | None:
+    """The stage of a prowam run, "wam" for a LeRobot ``prowam`` checkpoint (lerobot-train), else None."""
+    from lerobot_policy_prowam.convert import lerobot_prowam_folder
     from prowam_model.checkpoint import last_checkpoint, read_config
 
+    if lerobot_prowam_folder(run_dir) is not None:
+        return "wam"
     ckpt = last_checkpoint(run_dir)
     return None if ckpt is None else read_config(ckpt).get("stage")
 

@@ -1,7 +1,8 @@
 """``prowam train DATASET_DIR --stage progress|wam --out RUN_DIR``.
 
 Stage 1 (``--stage progress``) trains the SS-DTPE progress encoder alone on a dataset
-with prefix targets (``prowam label-prefix``). Stage 2 (``--stage wam``) is not built yet.
+with prefix targets (``prowam label-prefix``). Stage 2 (``--stage wam --progress RUN1``) trains the
+joint WAM with HPIM on the frozen SS-DTPE of a stage-1 run (gate labels from ``prowam label-gates``).
 
 Several processes train one run under torchrun (gloo on CPU, nccl with --device cuda,
 one GPU per process); the result equals one process with the same batch_size, which
@@ -11,6 +12,8 @@ Usage examples:
     prowam train runs/sample/dataset --stage progress --out runs/sample/progress
     prowam train ds --stage progress --out run --config configs/progress_paper.toml --device cuda
     prowam train ds --stage progress --out run --resume          # after an interruption
+    prowam train runs/sample/dataset --stage wam --progress runs/sample/progress --out runs/sample/wam
+    prowam train ds --stage wam --progress run1 --out run2 --config configs/wam_cpu.toml
     torchrun --standalone --nproc_per_node 2 -m prowam_cli train ds --stage progress --out run
     torchrun --standalone --nproc_per_node 8 -m prowam_cli train ds --stage progress --out run \
         --config configs/progress_paper.toml --device cuda --precision bf16 --compile
@@ -39,7 +42,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stage", choices=("progress", "wam"), required=True)
     p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR")
     p.add_argument(
-        "--config", type=Path, help="TOML with [model] (preset = cpu|paper, SSDTPEConfig fields) and [train]"
+        "--config",
+        type=Path,
+        help="stage 1: TOML with [model] (preset = cpu|paper, SSDTPEConfig fields) and [train]; "
+        "stage 2: [model] (WAMConfig fields), [model.hpim], [model.flow], [train] (configs/wam_cpu.toml)",
     )
     p.add_argument("--progress", type=Path, metavar="STAGE1_RUN_DIR", help="stage 2: the frozen SS-DTPE run")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last")

@@ -1,4 +1,4 @@
-"""The ``prowam`` entry point: subcommands listed, stubs refuse with exit 2, console script installed."""
+"""The ``prowam`` entry point: subcommands listed, console script installed."""
 
 from __future__ import annotations
 
@@ -12,23 +12,12 @@ import pytest
 from prowam_cli.main import build_parser, main
 
 COMMANDS = ("ingest", "label-gates", "label-prefix", "train", "eval", "inspect")
-NOT_BUILT = {
-    "train --stage wam": ["train", "ds", "--stage", "wam", "--out", "run"],
-    "eval --stage wam / --env": ["eval", "run", "--stage", "wam"],
-}
 
 
 def test_help_lists_every_subcommand() -> None:
     text = build_parser().format_help()
     for cmd in COMMANDS:
         assert f"    {cmd}" in text
-
-
-@pytest.mark.parametrize("cmd", sorted(NOT_BUILT))
-def test_not_built_subcommands_say_so(cmd: str, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(NOT_BUILT[cmd]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err == f"prowam {cmd}: not built yet in this version"
 
 
 def test_inspect_missing_path(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

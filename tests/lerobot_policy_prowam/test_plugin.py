@@ -126,7 +126,7 @@ def test_lerobot_train_saves_a_checkpoint_that_prowam_eval_and_lerobot_open(
 
     # prowam eval opens the pretrained_model folder (and the output folder) as a stage-2 run
     out = tmp_path / "eval"
-    assert main(["eval", str(folder), str(root), "--stage", "wam", "--out", str(out), "--stride", "8"]) == 0
+    assert main(["eval", str(folder), str(root), "--out", str(out), "--stride", "8"]) == 0
     assert "action chunk" in capsys.readouterr().out
     m = json.loads((out / "metrics.json").read_text())
     stage1_split = json.loads((progress / "config.json").read_text())["val_episodes"]
