@@ -35,6 +35,7 @@ import dataclasses
 import json
 import logging
 import math
+import time
 import tomllib
 from collections.abc import Callable
 from contextlib import ExitStack, nullcontext
@@ -330,6 +331,7 @@ class TrainResult:
     losses: list[dict[str, float]]  # every log_every steps
     train_episodes: list[int]
     val_episodes: list[int]
+    loop_s: float = 0.0  # wall time of the step loop (checkpoints included, setup not): bench/bench_train.py
 
 
 def train_progress(
@@ -433,6 +435,7 @@ def _train(
         total=train_cfg.steps,
     )
     model.train()
+    loop_start = time.perf_counter()
     with (run / "log.jsonl").open("a") if main else nullcontext() as log:
         for step in bar:
             win = stream.at(step)
@@ -459,7 +462,7 @@ def _train(
                 extra = _state_for_checkpoint(state)  # a collective: every rank takes part
                 dist.on_main(save_checkpoint, run, step + 1, raw, config, opt, extra, {"lr": sched.get_last_lr()[0]})
     dist.barrier()  # rank 0's last checkpoint is written before any rank returns
-    return TrainResult(run, end, losses, train_ids, val_ids)
+    return TrainResult(run, end, losses, train_ids, val_ids, time.perf_counter() - loop_start)
 
 
 def build_model(run_config: dict[str, Any]) -> ProgressModel:
