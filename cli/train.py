@@ -25,6 +25,7 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
+from typing import Any
 
 from prowam_cli._common import EXIT_OK, fail
 
@@ -64,49 +65,29 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.stage == "wam":
-        return run_wam(args)
     from prowam_data.fsutil import LockedError
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
     from prowam_model.data import DataError
     from prowam_model.distributed import DistributedError, is_main
     from prowam_model.text import TextError
-    from prowam_model.train_progress import TrainConfigError, load_config, train_progress
+    from prowam_model.train_progress import TrainConfigError
+    from prowam_model.train_wam import WAMTrainConfigError
 
+    if args.stage == "wam" and args.progress is None:
+        return fail("train --stage wam needs --progress STAGE1_RUN_DIR (a run of `prowam train --stage progress`)")
+    errors = (TrainConfigError, WAMTrainConfigError, DataError, DatasetError, TextError, CheckpointError)
     try:
-        model_cfg, train_cfg = load_config(args.config)
-        overrides = {"steps": args.steps, "precision": args.precision, "compile": args.compile}
-        train_cfg = dataclasses.replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
-        result = train_progress(
-            args.dataset,
-            args.out,
-            model_cfg,
-            train_cfg,
-            device=args.device,
-            resume=args.resume,
-            progress=sys.stderr.isatty(),
-        )
-    except (
-        TrainConfigError,
-        DataError,
-        DatasetError,
-        TextError,
-        CheckpointError,
-        FileExistsError,
-        LockedError,
-        DistributedError,
-    ) as err:
+        result, parts = _train_wam(args) if args.stage == "wam" else _train_progress(args)
+    except (*errors, FileExistsError, LockedError, DistributedError) as err:
         return fail(str(err))
     except ValueError as err:
         return fail(f"{args.config or 'config'}: {err}")
     if not is_main():  # under torchrun rank 0 alone reports
         return EXIT_OK
     first, last = result.losses[0], result.losses[-1]
-    print(
-        f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} "
-        f"(sem {first['sem']:.4f} -> {last['sem']:.4f}, temp {first['temp']:.4f} -> {last['temp']:.4f})"
-    )
+    detail = ", ".join(f"{k} {first[k]:.4f} -> {last[k]:.4f}" for k in parts if k in last)
+    print(f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} ({detail})")
     print(
         f"train episodes {result.train_episodes}, held out {result.val_episodes}; "
         f"checkpoint {result.run / 'checkpoints' / 'last'}"
@@ -114,46 +95,29 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def run_wam(args: argparse.Namespace) -> int:
-    """Stage 2: the joint WAM with HPIM on the frozen SS-DTPE of ``--progress``."""
-    from prowam_data.fsutil import LockedError
-    from prowam_data.labels import DatasetError
-    from prowam_model.checkpoint import CheckpointError
-    from prowam_model.data import DataError
-    from prowam_model.distributed import DistributedError, is_main
-    from prowam_model.text import TextError
-    from prowam_model.train_wam import WAMTrainConfigError, load_wam_config, train_wam
+def _overrides(args: argparse.Namespace) -> dict[str, object]:
+    """[train] values given on the command line."""
+    given = {"steps": args.steps, "precision": args.precision, "compile": args.compile}
+    return {k: v for k, v in given.items() if v is not None}
 
-    if args.progress is None:
-        return fail("train --stage wam needs --progress STAGE1_RUN_DIR (a run of `prowam train --stage progress`)")
-    try:
-        model_cfg, train_cfg = load_wam_config(args.config)
-        overrides = {"steps": args.steps, "precision": args.precision, "compile": args.compile}
-        train_cfg = dataclasses.replace(train_cfg, **{k: v for k, v in overrides.items() if v is not None})
-        result = train_wam(
-            args.dataset,
-            args.out,
-            args.progress,
-            model_cfg,
-            train_cfg,
-            device=args.device,
-            resume=args.resume,
-            progress=sys.stderr.isatty(),
-        )
-    except (WAMTrainConfigError, DataError, DatasetError, TextError, CheckpointError, FileExistsError) as err:
-        return fail(str(err))
-    except (LockedError, DistributedError) as err:
-        return fail(str(err))
-    except ValueError as err:
-        return fail(f"{args.config or 'config'}: {err}")
-    if not is_main():  # under torchrun rank 0 alone reports
-        return EXIT_OK
-    first, last = result.losses[0], result.losses[-1]
-    print(
-        f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} "
-        f"(act {first['act']:.4f} -> {last['act']:.4f}, vid {first['vid']:.4f} -> {last['vid']:.4f}"
-        + (f", gate {first['gate']:.4f} -> {last['gate']:.4f})" if "gate" in last else ")")
-    )
-    print(f"train episodes {result.train_episodes}, held out {result.val_episodes}; "
-          f"checkpoint {result.run / 'checkpoints' / 'last'}")  # fmt: skip
-    return EXIT_OK
+
+def _train_progress(args: argparse.Namespace) -> tuple[Any, tuple[str, ...]]:
+    """Stage 1: SS-DTPE alone."""
+    from prowam_model.train_progress import load_config, train_progress
+
+    model_cfg, train_cfg = load_config(args.config)
+    train_cfg = dataclasses.replace(train_cfg, **_overrides(args))
+    result = train_progress(args.dataset, args.out, model_cfg, train_cfg, device=args.device, resume=args.resume,
+                            progress=sys.stderr.isatty())  # fmt: skip
+    return result, ("sem", "temp")
+
+
+def _train_wam(args: argparse.Namespace) -> tuple[Any, tuple[str, ...]]:
+    """Stage 2: the joint WAM with HPIM on the frozen SS-DTPE of ``--progress``."""
+    from prowam_model.train_wam import load_wam_config, train_wam
+
+    model_cfg, train_cfg = load_wam_config(args.config)
+    train_cfg = dataclasses.replace(train_cfg, **_overrides(args))
+    result = train_wam(args.dataset, args.out, args.progress, model_cfg, train_cfg, device=args.device,
+                       resume=args.resume, progress=sys.stderr.isatty())  # fmt: skip
+    return result, ("act", "vid", "gate")
