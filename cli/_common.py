@@ -13,4 +13,3 @@ def fail(message: str) -> int:
     """Print one line on stderr and return the failure exit code."""
     print(f"prowam: error: {' '.join(str(message).split())}", file=sys.stderr)
     return EXIT_FAILED
-

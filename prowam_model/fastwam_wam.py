@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from prowam_model.fastwam_backbone import FastWAMBackboneConfig, build_fastwam_backbone
 from prowam_model.hpim import HPIM
-from prowam_model.wam import WAMBatch, WAMConfig, WAMOutput, gate_loss
+from prowam_model.wam import WAMBatch, WAMConfig, WAMOutput, wam_objective
 
 
 def backbone_config(
@@ -150,13 +150,7 @@ class FastJointWAM(nn.Module):
             sample["progress"] = batch.z  # (B, P, D_p)
         d, logit = self.gate(batch, self.current_tokens(batch.image))
         out = self.backbone.losses(sample, future_bias=self.future_bias(batch.z, d))
-        parts = {"act": out["loss_act"], "vid": out["loss_vid"]}
-        loss = parts["act"] + self.cfg.lambda_vid * parts["vid"]
-        if logit is not None:
-            parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid)
-            if self.cfg.hpim.gate_supervision:
-                loss = loss + self.cfg.hpim.lambda_gate * parts["gate"]
-        return WAMOutput(loss=loss, parts=parts, gate=d, gate_logit=logit)
+        return wam_objective(self.cfg, {"act": out["loss_act"], "vid": out["loss_vid"]}, d, logit, batch)
 
     # -- sampling -----------------------------------------------------------------------------
 

@@ -405,12 +405,7 @@ class JointWAM(nn.Module):
             "act": masked_mean(squared_error(v_act, self.flow.target(batch.actions, eps_a)), batch.action_valid),
             "vid": masked_mean(squared_error(v_vid, self.flow.target(fut, eps_v)), fut_valid),
         }
-        loss = parts["act"] + self.cfg.lambda_vid * parts["vid"]
-        if logit is not None:
-            parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid, masked_mean)
-            if self.cfg.hpim.gate_supervision:
-                loss = loss + self.cfg.hpim.lambda_gate * parts["gate"]
-        return WAMOutput(loss=loss, parts=parts, gate=d, gate_logit=logit)
+        return wam_objective(self.cfg, parts, d, logit, batch, masked_mean)
 
     # -- sampling -----------------------------------------------------------------------------
 
@@ -438,6 +433,27 @@ class JointWAM(nn.Module):
             x_v = self.flow.step(x_v, v_vid, delta)
             x_a = self.flow.step(x_a, v_act, delta)
         return x_a, x_v, d
+
+
+def wam_objective(
+    cfg: WAMConfig,
+    parts: dict[str, Tensor],
+    d: Tensor,
+    logit: Tensor | None,
+    batch: WAMBatch,
+    masked_mean: MaskedMean = local_masked_mean,
+) -> WAMOutput:
+    """L_act + lambda_vid L_vid (+ lambda_gate L_gate on valid frames) (eq:hpim_training_objective).
+
+    ``parts`` holds "act" and "vid"; "gate" is added when the gate is learned (``logit``), and enters
+    the loss unless gate supervision is switched off.
+    """
+    loss = parts["act"] + cfg.lambda_vid * parts["vid"]
+    if logit is not None:
+        parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid, masked_mean)
+        if cfg.hpim.gate_supervision:
+            loss = loss + cfg.hpim.lambda_gate * parts["gate"]
+    return WAMOutput(loss=loss, parts=parts, gate=d, gate_logit=logit)
 
 
 def gate_loss(logit: Tensor, target: Tensor, valid: Tensor, masked_mean: MaskedMean = local_masked_mean) -> Tensor:

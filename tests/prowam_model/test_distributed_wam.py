@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,11 +18,9 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file
+from wam_helpers import tiny_stage1
 
-from prowam_cli.main import main
 from prowam_model.data import load_episodes
-from prowam_model.ss_dtpe import SSDTPEConfig
-from prowam_model.train_progress import TrainConfig, train_progress
 from prowam_model.wam_data import FrameSampler
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,18 +62,8 @@ def torchrun(nproc: int, *args: str) -> subprocess.CompletedProcess[str]:
 
 @pytest.fixture(scope="module")
 def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("ddp_wam") / "dataset"
-    shutil.copytree(sample_dataset, root)
-    assert main(["label-gates", str(root), "--config", str(REPO / "sample_data" / "labels.toml")]) == 0
-    assert main(["label-prefix", str(root)]) == 0
-    run = root.parent / "progress"
-    tiny = SSDTPEConfig.cpu_preset(
-        hidden=16, heads=2, ffn_mult=2, progress_tokens=2, mamba_state=4, obs_channels=8, image_size=(32, 32),
-        temp_dim=8,
-    )  # fmt: skip
-    train_progress(root, run, tiny, TrainConfig(steps=2, batch_size=2, window=4, checkpoint_every=2,
-                                                text_encoder="learned"))  # fmt: skip
-    return root, run
+    # learned text: MiniLM's fp32 features depend on the thread count
+    return tiny_stage1(sample_dataset, tmp_path_factory.mktemp("ddp_wam"), text_encoder="learned")
 
 
 def test_two_processes_equal_one_process_for_stage_2(stage1: tuple[Path, Path], tmp_path: Path) -> None:

@@ -5,43 +5,25 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
+from wam_helpers import TINY_W, tiny_stage1
 
 from prowam_cli.main import main
-from prowam_model.flow import FlowConfig
-from prowam_model.hpim import HPIMConfig
-from prowam_model.ss_dtpe import SSDTPEConfig
-from prowam_model.train_progress import TrainConfig, train_progress
 from prowam_model.train_wam import WAMTrainConfig, train_wam
-from prowam_model.wam import WAMConfig
 
 REPO = Path(__file__).resolve().parents[2]
-TINY_P = SSDTPEConfig.cpu_preset(
-    hidden=16, heads=2, ffn_mult=2, progress_tokens=2, mamba_state=4, obs_channels=8, image_size=(32, 32), temp_dim=8
-)
-TINY_W = WAMConfig(
-    dim=16, heads=2, ffn_mult=2, layers=3, action_horizon=4, future_frames=2, frame_stride=2, latent_resolution=8,
-    latent_patch=4, hpim=HPIMConfig(dim=8, heads=2), flow=FlowConfig(infer_steps=2),
-)  # fmt: skip
 TINY_T = WAMTrainConfig(steps=60, batch_size=8, lr=3e-3, warmup_steps=0, checkpoint_every=30, log_every=1)
 
 
 @pytest.fixture(scope="module")
 def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A gate- and prefix-labeled copy of the sample, and a tiny stage-1 run on it."""
-    root = tmp_path_factory.mktemp("wam") / "dataset"
-    shutil.copytree(sample_dataset, root)
-    assert main(["label-gates", str(root), "--config", str(REPO / "sample_data" / "labels.toml")]) == 0
-    assert main(["label-prefix", str(root)]) == 0
-    run = root.parent / "progress"
-    train_progress(root, run, TINY_P, TrainConfig(steps=4, batch_size=2, window=4, checkpoint_every=4, log_every=1))
-    return root, run
+    return tiny_stage1(sample_dataset, tmp_path_factory.mktemp("wam"))
 
 
 @pytest.fixture(scope="module")
