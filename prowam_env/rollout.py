@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from prowam_env.errors import EnvError
-from prowam_env.pick_place import ACTION_DIM, STAGES
+from prowam_env.pick_place import STAGES
 from prowam_env.world import FPS
 
 logger = logging.getLogger(__name__)
@@ -104,14 +104,20 @@ def rollout(
     progress: bool = False,
 ) -> RolloutResult:
     """Run ``episodes`` episodes (``env.reset(seed=seed + i)``, ``policy.reset()``, then
-    ``policy.act(obs, env.task)[0]`` per step until termination or truncation)."""
+    ``policy.act(obs, instruction)[0]`` per step until termination or truncation).
+
+    Any gymnasium env works: the instruction is ``env.unwrapped.task`` or ``info["task"]``;
+    ``info["stages"]`` (a dict of booleans by stage name) and ``info["is_success"]`` are read
+    when the env reports them (missing ones count as not reached)."""
     if episodes < 1:
         raise EnvError(f"episodes must be >= 1, got {episodes}")
     task_env = env.unwrapped
+    action_dim = int(np.prod(env.action_space.shape))  # 8 for prowam/PickPlace-v0
     outcomes: list[EpisodeOutcome] = []
     frames: list[np.ndarray] = []
     for i in tqdm(range(episodes), desc="Rollout", unit="episode", disable=not progress):
         obs, info = env.reset(seed=seed + i)
+        task = str(getattr(task_env, "task", None) or info.get("task", ""))  # the instruction
         policy.reset()
         record = video_path is not None and i == 0
         if record:
@@ -119,16 +125,16 @@ def rollout(
         done = False
         steps = 0
         while not done:
-            chunk = np.asarray(policy.act(obs, task_env.task))
-            if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != ACTION_DIM:
-                raise EnvError(f"policy.act must return an action chunk of shape (k, {ACTION_DIM}), got {chunk.shape}")
+            chunk = np.asarray(policy.act(obs, task))
+            if chunk.ndim != 2 or chunk.shape[0] < 1 or chunk.shape[1] != action_dim:
+                raise EnvError(f"policy.act must return an action chunk of shape (k, {action_dim}), got {chunk.shape}")
             obs, _, terminated, truncated, info = env.step(chunk[0])
             steps += 1
             done = terminated or truncated
             if record:
                 frames.append(task_env.render())
-        stages = tuple(bool(info["stages"][name]) for name in STAGES)
-        outcomes.append(EpisodeOutcome(seed + i, info["task"], bool(info["is_success"]), stages, steps))
+        stages = tuple(bool(info.get("stages", {}).get(name, False)) for name in STAGES)
+        outcomes.append(EpisodeOutcome(seed + i, task, bool(info.get("is_success", False)), stages, steps))
         logger.info("episode %d (seed %d): success %s, stages %s, %d steps", i, seed + i, stages[-1], stages, steps)
     if video_path is not None:
         _write_video(Path(video_path), frames)
