@@ -22,10 +22,11 @@ if [ "$dev" = cuda ]; then
   "$py" -c "import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)" \
     || { echo "gpu_check: no CUDA GPU"; exit 1; }
   "$py" -c "import torch; p = torch.cuda.get_device_properties(0); print(f'gpu_check on {p.name}, {p.total_memory / 2**30:.0f} GiB')"
-  s1_steps=200 s2_steps=300 bench_steps=30 preset=paper depths="30 20 12 6 2"
+  s1_steps=200 s2_steps=300 bench_steps=30 preset=paper depths="30 20 12 6 2" fw_dtype=bf16
 else
   echo "gpu_check: dry run on $dev"
-  s1_steps=4 s2_steps=4 bench_steps=2 preset=tiny depths="2"
+  # stage 2 warms up for 50 steps; LeRobot's Wan time embedding autocasts to fp32 on CUDA only, so fp32 here
+  s1_steps=4 s2_steps=60 bench_steps=2 preset=tiny depths="2" fw_dtype=fp32
 fi
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
@@ -44,7 +45,8 @@ echo "== 3. stage-2 smoke run (bf16) and throughput"
 s1=$(date +%s)
 prowam train "$ds" --stage progress --out "$work/p" --steps "$s1_steps" --device "$dev" --precision bf16 | tail -1
 prowam train "$ds" --stage wam --progress "$work/p" --out "$work/w" --steps "$s2_steps" --device "$dev" --precision bf16 \
-  | tee "$work/stage2.txt" | head -1
+  > "$work/stage2.txt"
+sed -n 1p "$work/stage2.txt"
 prowam eval "$work/w" "$ds" --stride 2 | tee "$work/eval.txt" | sed -n 2,3p
 smoke_s=$(( $(date +%s) - s1 ))
 "$py" bench/bench_train_wam.py "$ds" "$work/p" --device "$dev" --precision fp32 --steps "$bench_steps" | tee "$work/wam_fp32.txt" | sed -n 3,5p
@@ -53,10 +55,10 @@ smoke_s=$(( $(date +%s) - s1 ))
 echo "== 4. policy latency"
 "$py" bench/bench_policy.py "$work/w" --device "$dev" --ticks 16 | tee "$work/policy.txt"
 
-echo "== 5. Fast-WAM backbone, $preset widths, bf16"
+echo "== 5. Fast-WAM backbone, $preset widths, $fw_dtype"
 fastwam_line="did not fit at any of: $depths layers"
 for layers in $depths; do
-  if "$py" bench/bench_fastwam.py --preset "$preset" --device "$dev" --dtype bf16 --layers "$layers" --repeats 2 \
+  if "$py" bench/bench_fastwam.py --preset "$preset" --device "$dev" --dtype "$fw_dtype" --layers "$layers" --repeats 2 \
       > "$work/fastwam.txt" 2>&1; then
     cat "$work/fastwam.txt"
     fastwam_line="$layers layers: $(grep -m1 'train step' "$work/fastwam.txt" | tr -s ' ')"
@@ -72,7 +74,7 @@ echo "| stage 1 steps | $(grep -m2 -E 'bf16|fp32' "$work/bench_train.txt" | tr -
 echo "| stage 2 fp32 step | $(sed -n 3p "$work/wam_fp32.txt" | tr -s ' ') |"
 echo "| stage 2 bf16 step | $(sed -n 3p "$work/wam_bf16.txt" | tr -s ' ') |"
 echo "| stage 2 bf16 memory | $(sed -n 5p "$work/wam_bf16.txt") |"
-echo "| stage-2 smoke run (train 200 + 300 steps, eval) | ${smoke_s} s; $(head -1 "$work/stage2.txt" | cut -c1-100) |"
+echo "| stage-2 smoke run (train $s1_steps + $s2_steps steps, eval) | ${smoke_s} s; $(head -1 "$work/stage2.txt" | cut -c1-100) |"
 echo "| policy | $(sed -n 3p "$work/policy.txt" | tr -s ' ') |"
 echo "| Fast-WAM backbone (largest depth that fits) | $fastwam_line |"
 echo "| total | $(( $(date +%s) - t0 )) s |"
