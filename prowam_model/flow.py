@@ -82,11 +82,3 @@ def local_masked_mean(values: Tensor, keep: Tensor) -> Tensor:
 def squared_error(pred: Tensor, target: Tensor) -> Tensor:
     """Per-token squared error averaged over channels: (B, N, C) -> (B, N)."""
     return ((pred - target) ** 2).mean(-1)
-
-
-def masked_mse(pred: Tensor, target: Tensor, keep: Tensor) -> Tensor:
-    """Mean squared error over the kept tokens: pred/target (B, N, C), keep bool (B, N).
-
-    Padded chunk steps past an episode's end add nothing.
-    """
-    return local_masked_mean(squared_error(pred, target), keep)
