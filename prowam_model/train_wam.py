@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import time
 import tomllib
 from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
@@ -33,7 +34,7 @@ from prowam_model.checkpoint import (
     save_checkpoint,
 )
 from prowam_model.data import load_episodes
-from prowam_model.train_progress import ProgressModel, TaskText, build_model, cosine_schedule, task_text
+from prowam_model.train_progress import ProgressModel, TaskText, TrainResult, build_model, cosine_schedule, task_text
 from prowam_model.wam import JointWAM, WAMConfig
 from prowam_model.wam_data import FrameSampler, Normalizer, WAMDataset, collate, load_wam_dataset
 
@@ -170,15 +171,6 @@ def load_wam_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, A
     return config, model, ckpt
 
 
-@dataclass
-class WAMTrainResult:
-    run: Path
-    steps: int
-    losses: list[dict[str, float]]
-    train_episodes: list[int]
-    val_episodes: list[int]
-
-
 def train_wam(
     dataset: Path,
     run: Path,
@@ -189,7 +181,7 @@ def train_wam(
     resume: bool = False,
     progress: bool = False,
     stop_after: int | None = None,
-) -> WAMTrainResult:
+) -> TrainResult:
     """Train the WAM + HPIM on ``dataset`` into ``run`` with the frozen SS-DTPE of ``progress_run``.
 
     Under torchrun every process calls this (it joins and leaves the process group itself);
@@ -227,7 +219,7 @@ def _train(
     resume: bool,
     progress: bool,
     stop_after: int | None,
-) -> WAMTrainResult:
+) -> TrainResult:
     from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
@@ -295,6 +287,7 @@ def _train(
                total=train_cfg.steps)  # fmt: skip
     model.train()
     action_dim = first.action.shape[1]
+    loop_start = time.perf_counter()
     with (run / "log.jsonl").open("a") if main else nullcontext() as log:
         for step in bar:
             picks = sampler.at(step)[rows.start : rows.stop]
@@ -325,7 +318,7 @@ def _train(
             if (step + 1) % train_cfg.checkpoint_every == 0 or step + 1 == train_cfg.steps:
                 dist.on_main(save_checkpoint, run, step + 1, model, config, opt, {}, {"lr": sched.get_last_lr()[0]})
     dist.barrier()  # rank 0's last checkpoint is written before any rank returns
-    return WAMTrainResult(run, end, losses, train_ids, val_ids)
+    return TrainResult(run, end, losses, train_ids, val_ids, loop_s=time.perf_counter() - loop_start)
 
 
 def _prepare_run(run: Path, resume: bool, config: dict[str, Any]) -> Path | None:
