@@ -76,6 +76,28 @@ def last_checkpoint(run: Path) -> Path | None:
     return link.resolve() if link.exists() else None
 
 
+def open_checkpoint(
+    run: Path, checkpoint: Path | None, stage: str, required: tuple[str, ...]
+) -> tuple[Path, dict[str, Any], dict[str, torch.Tensor]]:
+    """A run's checkpoint (``checkpoint`` or ``run/checkpoints/last``) of ``stage``: (path, config, weights).
+
+    Refuses a missing checkpoint, another stage's, a pickle (before anything else is read
+    into a model) and a config.json without the ``required`` keys, each with one line.
+    """
+    names = {"progress": "progress (stage 1)", "wam": "wam (stage 2)"}
+    ckpt = Path(checkpoint) if checkpoint else last_checkpoint(Path(run))
+    if ckpt is None:
+        raise CheckpointError(f"{run}: no checkpoint (checkpoints/last missing); train first")
+    config = read_config(ckpt)
+    if config.get("stage") != stage:
+        raise CheckpointError(f"{ckpt}: a {config.get('stage')!r} checkpoint, not a {names.get(stage, stage)} one")
+    weights = read_weights(ckpt)
+    missing = [k for k in required if k not in config]
+    if missing:
+        raise CheckpointError(f"{ckpt}: config.json lacks {', '.join(missing)}")
+    return ckpt, config, weights
+
+
 def read_config(path: Path) -> dict[str, Any]:
     """config.json of a checkpoint (``path`` is the checkpoint or its pretrained_model folder)."""
     f = _pretrained(path) / CONFIG_FILE

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from prowam_model.checkpoint import CheckpointError, last_checkpoint, load_weights, read_config, read_weights
+from prowam_model.checkpoint import load_weights, open_checkpoint
 from prowam_model.data import EpisodeData, load_episodes
 from prowam_model.text import TextEncoder, load_text_encoder
 from prowam_model.train_progress import ProgressModel, TaskText, build_model, task_text
@@ -34,17 +34,8 @@ class EpisodeRollout:
 
 
 def load_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, Any], ProgressModel, Path]:
-    run = Path(run)
-    ckpt = Path(checkpoint) if checkpoint else last_checkpoint(run)
-    if ckpt is None:
-        raise CheckpointError(f"{run}: no checkpoint (checkpoints/last missing); train first")
-    config = read_config(ckpt)
-    if config.get("stage") != "progress":
-        raise CheckpointError(f"{ckpt}: a {config.get('stage')!r} checkpoint, not a progress (stage 1) one")
-    weights = read_weights(ckpt)  # refuse pickles before anything else
-    missing = [k for k in ("model", "action_dim", "text_encoder", "dataset") if k not in config]
-    if missing:
-        raise CheckpointError(f"{ckpt}: config.json lacks {', '.join(missing)}")
+    required = ("model", "action_dim", "text_encoder", "dataset")
+    ckpt, config, weights = open_checkpoint(run, checkpoint, "progress", required)
     model = build_model(config)
     load_weights(model, ckpt, weights)
     model.eval()

@@ -29,8 +29,7 @@ from prowam_model.checkpoint import (
     last_checkpoint,
     load_training_state,
     load_weights,
-    read_config,
-    read_weights,
+    open_checkpoint,
     save_checkpoint,
 )
 from prowam_model.data import load_episodes
@@ -155,16 +154,8 @@ def load_wam_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, A
     folder = lerobot_prowam_folder(Path(checkpoint) if checkpoint else run)
     if folder is not None:
         return load_lerobot_prowam(folder)
-    ckpt = Path(checkpoint) if checkpoint else last_checkpoint(run)
-    if ckpt is None:
-        raise CheckpointError(f"{run}: no checkpoint (checkpoints/last missing); train first")
-    config = read_config(ckpt)
-    if config.get("stage") != "wam":
-        raise CheckpointError(f"{ckpt}: a {config.get('stage')!r} checkpoint, not a wam (stage 2) one")
-    weights = read_weights(ckpt)
-    missing = [k for k in ("model", "progress_config", "action_dim", "state_dim", "text_dim") if k not in config]
-    if missing:
-        raise CheckpointError(f"{ckpt}: config.json lacks {', '.join(missing)}")
+    required = ("model", "progress_config", "action_dim", "state_dim", "text_dim")
+    ckpt, config, weights = open_checkpoint(run, checkpoint, "wam", required)
     model = build_prowam(config)
     load_weights(model, ckpt, weights)
     model.eval()
