@@ -10,6 +10,7 @@ fresh state and a row's text never changes inside a window.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,8 +113,21 @@ def load_episodes(root: Path, image_key: str | None, image_size: tuple[int, int]
     return episodes
 
 
-def split_episodes(indices: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """A deterministic held-out split (at least one episode on each side when possible)."""
+def split_episodes(
+    indices: list[int], val_fraction: float, seed: int, val_episodes: Sequence[int] = (), dataset: Path | None = None
+) -> tuple[list[int], list[int]]:
+    """A deterministic held-out split (at least one episode on each side when possible).
+
+    ``val_episodes`` names the held-out episodes explicitly (cross-validation folds);
+    otherwise ``val_fraction`` of them are drawn with ``seed``.
+    """
+    if val_episodes:
+        missing = sorted(set(val_episodes) - set(indices))
+        if missing:
+            raise DataError(f"{dataset}: val_episodes {missing} not in the dataset (episodes {sorted(indices)})")
+        if not set(indices) - set(val_episodes):
+            raise DataError(f"{dataset}: val_episodes {sorted(val_episodes)} leave no episode to train on")
+        return sorted(set(indices) - set(val_episodes)), sorted(val_episodes)
     order = np.random.default_rng(seed).permutation(sorted(indices)).tolist()
     n_val = min(max(1, round(val_fraction * len(order))), len(order) - 1) if len(order) > 1 else 0
     return sorted(order[n_val:]), sorted(order[:n_val])

@@ -75,7 +75,8 @@ class TrainConfig:
     warmup_steps: int = 0  # linear warm-up before the cosine decay
     grad_clip: float = 1.0  # max gradient norm (paper)
     seed: int = 0
-    val_fraction: float = 0.2  # held-out episodes (at least one)
+    val_fraction: float = 0.2  # held-out episodes (at least one), drawn with seed
+    val_episodes: tuple[int, ...] = ()  # explicit held-out episode indices (cross-validation); () = val_fraction
     checkpoint_every: int = 100
     log_every: int = 10
     image_key: str = ""  # camera feature; "" = the dataset's first camera
@@ -92,6 +93,8 @@ class TrainConfig:
             raise ValueError(f"precision = {self.precision!r} must be one of {PRECISIONS}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction = {self.val_fraction} must be in (0, 1)")
+        if len(set(self.val_episodes)) != len(self.val_episodes):
+            raise ValueError(f"val_episodes = {list(self.val_episodes)} lists an episode twice")
         if self.warmup_steps >= self.steps:
             raise ValueError(f"warmup_steps = {self.warmup_steps} must be below steps = {self.steps}")
 
@@ -388,7 +391,9 @@ def _train(
     text_encoder = load_text_encoder(train_cfg.text_encoder)
     if not text_encoder.learned:
         model_cfg = dataclasses.replace(model_cfg, text_dim=text_encoder.dim)
-    train_ids, val_ids = split_episodes([e.episode_index for e in episodes], train_cfg.val_fraction, train_cfg.seed)
+    train_ids, val_ids = split_episodes(
+        [e.episode_index for e in episodes], train_cfg.val_fraction, train_cfg.seed, train_cfg.val_episodes, dataset
+    )
     train_eps = [e for e in episodes if e.episode_index in train_ids]
     text = task_text(text_encoder, episodes, dataset)
     stream = WindowStream(train_eps, train_cfg.batch_size, train_cfg.window, train_cfg.seed, rows=rows)

@@ -6,9 +6,17 @@ paper's Mamba aggregator, the ``none`` aggregator (no recurrence) and the
 logistic-regression probe on Z_t (mean over the progress tokens) of the training
 episodes to the generator's ground-truth stage (approach, grasp, transport, place,
 retreat) and reports its accuracy on the held-out episodes, next to the same probe on
-normalised time r_t = t / (T - 1). Prints the table; takes a few minutes per variant.
+time: t / mean training length (online) and r_t = t / (T - 1) (needs the episode's
+length). Every probe is reported at C = 1 and at the L2 strength picked by
+leave-one-training-episode-out cross-validation (held-out episodes never pick it).
+
+The sample has 10 episodes, so one split holds out only 2 (about 220 frames: one frame
+is 0.5 %). ``--folds 5`` retrains everything on 5 splits that hold out every episode
+once and pools the held-out frames. A few minutes per training here; ``--fold K`` runs
+one fold, so folds can train in parallel processes (then run without ``--fold`` to pool).
 
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe
+    .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe_cv --folds 5
 """
 
 from __future__ import annotations
@@ -19,8 +27,13 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from prowam_model.ss_dtpe import SSDTPEConfig
+    from prowam_model.train_progress import TrainConfig
 
 os.environ.setdefault("TQDM_DISABLE", "1")
 
@@ -42,75 +55,135 @@ def stage_labels(dataset: Path) -> dict[int, np.ndarray]:
     return out
 
 
-def probe_accuracy(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> float:
+PROBE_C = (1e-3, 1e-2, 1e-1, 1.0, 10.0)  # candidate inverse L2 strengths, chosen per feature by episode CV
+
+
+def probe_accuracy(
+    x_train: np.ndarray, y_train: np.ndarray, groups: np.ndarray, x_test: np.ndarray, y_test: np.ndarray
+) -> tuple[int, int]:
+    """(correct at C = 1, correct at the C picked by leave-one-training-episode-out CV) on the test frames.
+
+    Standardised multinomial logistic regression. The CV only sees training episodes
+    (``groups`` = their episode index), so the held-out episodes never choose the probe.
+    """
     from sklearn.linear_model import LogisticRegression
+    from sklearn.model_selection import GridSearchCV, LeaveOneGroupOut
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000))
-    clf.fit(x_train, y_train)
-    return float(clf.score(x_test, y_test))
+    def probe() -> object:
+        return make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000))
+
+    fixed = probe().fit(x_train, y_train)
+    search = GridSearchCV(probe(), {"logisticregression__C": list(PROBE_C)}, cv=LeaveOneGroupOut())
+    search.fit(x_train, y_train, groups=groups)
+    return int((fixed.predict(x_test) == y_test).sum()), int((search.predict(x_test) == y_test).sum())
+
+
+VARIANTS = {  # label -> (run folder, config change); every other setting is the same
+    "Z_t of SS-DTPE (mamba)": ("mamba", {}),
+    "Z_t of none aggregator": ("none", {"aggregator": "none"}),
+    "Z_t of time-only": ("time_only", {"inputs": "time_only"}),
+}
+TIME_FEATURES = ("time t / mean train length", "normalised time r_t = t/(T-1)")
+
+
+def folds_of(episodes: list[int], k: int) -> list[list[int]]:
+    """``k`` held-out sets covering every episode once (consecutive indices, sizes differ by at most 1)."""
+    return [[int(e) for e in part] for part in np.array_split(sorted(episodes), k)]
+
+
+def run_fold(
+    dataset: Path, out: Path, model_cfg: SSDTPEConfig, train_cfg: TrainConfig, stages: dict[int, np.ndarray]
+) -> dict:
+    """Train the variants (unless already trained in ``out``) and probe them on this split."""
+    from scipy.stats import spearmanr
+
+    from prowam_model.data import load_episodes
+    from prowam_model.eval_progress import _text_encoder, load_run, rollout
+    from prowam_model.train_progress import task_text, train_progress
+
+    counts: dict[str, tuple[int, int]] = {}
+    spearman: dict[str, float] = {}
+    for label, (folder, change) in VARIANTS.items():
+        run = out / folder
+        if not (run / "checkpoints" / "last").exists():
+            train_progress(dataset, run, dataclasses.replace(model_cfg, **change), train_cfg)
+        config, model, _ = load_run(run)
+        episodes = load_episodes(dataset, config.get("image_key") or None, tuple(model.encoder.cfg.image_size))
+        text = task_text(_text_encoder(config), episodes, dataset)
+        roll = {r.episode_index: r for r in rollout(model, episodes, text)}
+        train_ids, val_ids = config["train_episodes"], config["val_episodes"]
+        groups = np.concatenate([np.full(len(stages[e]), e) for e in train_ids])
+        y_tr = np.concatenate([stages[e] for e in train_ids])
+        y_te = np.concatenate([stages[e] for e in val_ids])
+        z_tr = np.concatenate([roll[e].z for e in train_ids])
+        z_te = np.concatenate([roll[e].z for e in val_ids])
+        counts[label] = probe_accuracy(z_tr, y_tr, groups, z_te, y_te)
+        spearman[label] = float(np.mean([spearmanr(roll[e].s_hat, np.arange(len(roll[e].s_hat)))[0] for e in val_ids]))
+        if folder == "mamba":
+            # online time t / mean training length (what the time-only variant sees), and r_t = t / (T - 1),
+            # which needs the episode's length T (unknown online): the stronger, privileged baseline
+            mean_len = float(np.mean([len(stages[e]) for e in train_ids]))
+            online = {e: np.arange(len(stages[e]))[:, None] / mean_len for e in stages}
+            privileged = {e: np.linspace(0.0, 1.0, len(stages[e]))[:, None] for e in stages}
+            for name, feature in zip(TIME_FEATURES, (online, privileged), strict=True):
+                x_tr = np.concatenate([feature[e] for e in train_ids])
+                x_te = np.concatenate([feature[e] for e in val_ids])
+                counts[name] = probe_accuracy(x_tr, y_tr, groups, x_te, y_te)
+    return {"val_episodes": val_ids, "frames": int(len(y_te)), "correct": counts, "spearman": spearman}
 
 
 def main() -> int:
     sys.path.insert(0, str(REPO))
     from prowam_model.data import load_episodes
-    from prowam_model.eval_progress import _text_encoder, load_run, rollout
-    from prowam_model.train_progress import load_config, task_text, train_progress
+    from prowam_model.train_progress import load_config
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
     ap.add_argument("--out", type=Path, default=Path("runs/probe"))
     ap.add_argument("--config", type=Path, help="training config (default: the CPU preset)")
     ap.add_argument("--steps", type=int)
+    ap.add_argument(
+        "--folds", type=int, default=0, help="K-fold over episodes (each held out once); 0 = the config's split"
+    )
+    ap.add_argument("--fold", type=int, help="only this fold (0-based), e.g. to train folds in parallel processes")
     args = ap.parse_args()
     stages = stage_labels(args.dataset)
     model_cfg, train_cfg = load_config(args.config)
     if args.steps:
         train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
-    variants = {  # label -> (run folder, config change)
-        "SS-DTPE (mamba)": ("mamba", {}),
-        "none aggregator": ("none", {"aggregator": "none"}),
-        "time-only": ("time_only", {"inputs": "time_only"}),
-    }
-    rows = []
-    r_feats: dict[str, np.ndarray] = {}
-    for name, (folder, change) in variants.items():
-        run = args.out / folder
-        if not (run / "checkpoints" / "last").exists():
-            train_progress(args.dataset, run, dataclasses.replace(model_cfg, **change), train_cfg)
-        config, model, _ = load_run(run)
-        episodes = load_episodes(args.dataset, config.get("image_key") or None, tuple(model.encoder.cfg.image_size))
-        text = task_text(_text_encoder(config), episodes, args.dataset)
-        roll = {r.episode_index: r for r in rollout(model, episodes, text)}
-        train_ids, val_ids = config["train_episodes"], config["val_episodes"]
-        x_tr = np.concatenate([roll[e].z for e in train_ids])
-        y_tr = np.concatenate([stages[e] for e in train_ids])
-        x_te = np.concatenate([roll[e].z for e in val_ids])
-        y_te = np.concatenate([stages[e] for e in val_ids])
-        rows.append((f"Z_t of {name}", probe_accuracy(x_tr, y_tr, x_te, y_te)))
-        if not r_feats:
-            # online time t / mean training length (what the time-only variant sees), and r_t = t / (T - 1),
-            # which needs the episode's length T (unknown online): the stronger, privileged baseline
-            mean_len = float(np.mean([len(stages[e]) for e in train_ids]))
-            for label, f in (
-                ("time t / mean train length", lambda n, m=mean_len: np.arange(n) / m),
-                ("normalised time r_t = t/(T-1)", lambda n: np.linspace(0, 1, n)),
-            ):
-                r_feats["train"] = np.concatenate([f(len(stages[e])) for e in train_ids])[:, None]
-                r_feats["test"] = np.concatenate([f(len(stages[e])) for e in val_ids])[:, None]
-                rows.append((label, probe_accuracy(r_feats["train"], y_tr, r_feats["test"], y_te)))
-            spearman = np.mean(
-                [
-                    np.corrcoef(np.argsort(np.argsort(roll[e].s_hat)), np.arange(len(roll[e].s_hat)))[0, 1]
-                    for e in val_ids
-                ]
-            )
-            print(f"held-out episodes {val_ids}; mean Spearman of s_t with time (mamba): {spearman:.3f}")
-    print(f"{'linear probe on':<34} held-out stage accuracy")
-    for label, acc in rows:
-        print(f"{label:<34} {acc:.3f}")
-    (args.out / "probe.json").write_text(json.dumps(dict(rows), indent=2) + "\n")
+    if args.folds == 1 or args.folds < 0 or (args.fold is not None and not 0 <= args.fold < args.folds):
+        ap.error(f"--folds {args.folds} --fold {args.fold}: need folds >= 2 and 0 <= fold < folds")
+    if args.folds:
+        ids = [e.episode_index for e in load_episodes(args.dataset, None, (8, 8))]
+        splits = {k: held for k, held in enumerate(folds_of(ids, args.folds)) if args.fold in (None, k)}
+    else:
+        splits = {None: list(train_cfg.val_episodes)}
+    results = []
+    for k, held in splits.items():
+        cfg = dataclasses.replace(train_cfg, val_episodes=tuple(held)) if k is not None else train_cfg
+        out = args.out / f"fold{k}" if k is not None else args.out
+        res = run_fold(args.dataset, out, model_cfg, cfg, stages)
+        print(f"fold {k}: held-out episodes {res['val_episodes']} ({res['frames']} frames)", flush=True)
+        results.append(res)
+    frames = sum(r["frames"] for r in results)
+    table = {}
+    print(f"{'linear probe on':<34} {'C = 1':>7} {'C by CV':>8}   held-out stage accuracy over {frames} frames")
+    for label in (*VARIANTS, *TIME_FEATURES):
+        fixed, cv = (sum(r["correct"][label][i] for r in results) / frames for i in (0, 1))
+        table[label] = {"C=1": fixed, "C_by_cv": cv}
+        print(f"{label:<34} {fixed:7.3f} {cv:8.3f}")
+    print(
+        "mean held-out Spearman of s_t with time: "
+        + ", ".join(
+            f"{label.removeprefix('Z_t of ')} {np.mean([r['spearman'][label] for r in results]):.3f}"
+            for label in VARIANTS
+        )
+    )
+    suffix = f"_fold{args.fold}" if args.fold is not None else ""
+    report = {"frames": frames, "accuracy": table, "folds": results}
+    (args.out / f"probe{suffix}.json").write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 

@@ -102,6 +102,9 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
         ('[model]\npreset = "huge"\n', "preset = 'huge'"),
         ("[train]\nsteps = 0\n", "steps = 0 must be >= 1"),
         ("[model]\naggregator = 'gru'\n", "aggregator"),
+        ("[train]\nval_episodes = [1, 1]\n", "val_episodes = \\[1, 1\\] lists an episode twice"),
+        ("[train]\nval_episodes = [42]\n", "val_episodes \\[42\\] not in the dataset"),
+        ("[train]\nval_episodes = 3\n", "val_episodes"),
     ],
 )
 def test_bad_config_one_line(
@@ -114,6 +117,17 @@ def test_bad_config_one_line(
     assert rc == 1 and len(err.splitlines()) == 1, err
     assert re.search(match, err), err
     assert not (tmp_path / "r").exists()
+
+
+def test_explicit_held_out_episodes(labeled: Path, tmp_path: Path) -> None:
+    """``val_episodes`` (cross-validation folds) overrides the seeded split, in config.json and split.json."""
+    n_episodes = len(json.loads((labeled / "meta" / "prowam.json").read_text())["ingest"]["episodes"])
+    cfg = dataclasses.replace(TINY_TRAIN, steps=1, checkpoint_every=1, val_episodes=(3, 0))
+    res = train_progress(labeled, tmp_path / "run", TINY, cfg)
+    assert res.val_episodes == [0, 3] and res.train_episodes == [i for i in range(n_episodes) if i not in (0, 3)]
+    assert json.loads((tmp_path / "run" / "split.json").read_text())["val"] == [0, 3]
+    with pytest.raises(ValueError, match="leave no episode to train on"):
+        train_progress(labeled, tmp_path / "all", TINY, dataclasses.replace(cfg, val_episodes=tuple(range(n_episodes))))
 
 
 def test_dataset_without_prefix_targets(
