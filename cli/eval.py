@@ -100,17 +100,18 @@ def _progress(args: argparse.Namespace) -> int:
 
     metrics = evaluate_progress(args.run_dir, args.dataset, args.out, _episodes(args), args.checkpoint)
     print(f"progress on held-out episodes {metrics['episodes']} ({metrics['checkpoint']})")
-    print(f"{'episode':>7}  {'frames':>6}  {'spearman':>8}  {'kendall':>7}  {'backward':>8}  {'|s-mu|':>6}")
-    for ep, m in metrics["per_episode"].items():
-        print(
-            f"{ep:>7}  {m['frames']:>6}  {m['spearman']:>8.3f}  {m['kendall']:>7.3f}  {m['backward_fraction']:>8.3f}"
-            f"  {m['mae_vs_mu']:>6.2f}"
-        )
-    o = metrics["overall"]
     print(
-        f"{'overall':>7}  {'':>6}  {o['spearman']:>8.3f}  {o['kendall']:>7.3f}  {o['backward_fraction']:>8.3f}"
-        f"  {o['mae_vs_mu']:>6.2f}"
+        f"{'episode':>7}  {'frames':>6}  {'spearman':>8}  {'kendall':>7}  {'backward':>8}  {'|s-mu|':>6}"
+        f"  {'obs-frozen':>10}  {'act-mean':>8}"
     )
+    rows = [(ep, m) for ep, m in metrics["per_episode"].items()] + [("overall", metrics["overall"])]
+    for ep, m in rows:
+        frames = m.get("frames", "")
+        print(
+            f"{ep:>7}  {frames:>6}  {m['spearman']:>8.3f}  {m['kendall']:>7.3f}  {m['backward_fraction']:>8.3f}"
+            f"  {m['mae_vs_mu']:>6.2f}  {m['sensitivity_observation']:>10.4f}  {m['sensitivity_action']:>8.4f}"
+        )
+    print("obs-frozen / act-mean: mean |s_t change| / (M - 1) with the inputs frozen at frame 0 / at the mean action")
     out = args.out or args.run_dir / "eval_progress"
     print(f"wrote {out / 'metrics.json'} and plots")
     return EXIT_OK

@@ -5,12 +5,18 @@ semantic completion s_t = E_{j ~ pi_t}[j] with time, the fraction of adjacent st
 that go backwards, and the mean absolute error of s_t against mu_t = 1 + r_t (M - 1).
 Writes ``metrics.json`` (naming checkpoint, dataset and episodes) and two PNGs:
 progress curves, and the cosine-similarity matrix of the progress tokens over time.
+
+A frame counter would score well on all of those, so two evidence checks go with them:
+how far s_t moves (mean |s_t - s_t'| as a fraction of the prefix axis M - 1) when the
+episode is replayed with every observation frozen at the first frame, and with every
+previous action replaced by the dataset mean (0 after normalisation). Near 0 means the
+encoder ignores that input and counts steps.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +37,32 @@ class EpisodeRollout:
     mu: np.ndarray  # (T,) mu_t
     z: np.ndarray  # (T, D) progress tokens averaged over P
     num_tokens: int  # M
+
+
+ABLATIONS = ("observation", "action")  # evidence checks: frozen first frame, mean previous action
+
+
+def ablate(ep: EpisodeData, what: str) -> EpisodeData:
+    """``ep`` with its observations frozen at frame 0, or its previous actions at the dataset mean."""
+    if what == "observation":
+        return replace(ep, images=ep.images[:1].expand_as(ep.images).contiguous())
+    if what == "action":
+        return replace(ep, prev_action=torch.zeros_like(ep.prev_action))  # normalised: 0 = the mean action
+    raise ValueError(f"ablate: {what!r} is not one of {ABLATIONS}")
+
+
+def evidence_sensitivity(
+    model: ProgressModel, episodes: list[EpisodeData], text: TaskText, rollouts: list[EpisodeRollout]
+) -> dict[str, dict[int, float]]:
+    """Per ablation and episode: mean |s_t - s_t(ablated)| / (M - 1)."""
+    out: dict[str, dict[int, float]] = {}
+    for what in ABLATIONS:
+        ablated = rollout(model, [ablate(ep, what) for ep in episodes], text)
+        out[what] = {
+            r.episode_index: float(np.mean(np.abs(r.s_hat - a.s_hat)) / max(r.num_tokens - 1, 1))
+            for r, a in zip(rollouts, ablated, strict=True)
+        }
+    return out
 
 
 def load_run(run: Path, checkpoint: Path | None = None) -> tuple[dict[str, Any], ProgressModel, Path]:
@@ -150,7 +182,10 @@ def evaluate_progress(
     text = task_text(_text_encoder(config), all_eps, dataset)
     rollouts = rollout(model, eps, text)
     per = {str(r.episode_index): progress_metrics(r) for r in rollouts}
-    keys = ("spearman", "kendall", "backward_fraction", "mae_vs_mu")
+    for what, by_episode in evidence_sensitivity(model, eps, text, rollouts).items():
+        for index, value in by_episode.items():
+            per[str(index)][f"sensitivity_{what}"] = value
+    keys = ("spearman", "kendall", "backward_fraction", "mae_vs_mu", *(f"sensitivity_{w}" for w in ABLATIONS))
     overall = {k: float(np.mean([m[k] for m in per.values()])) for k in keys}
     out = Path(out) if out else Path(run) / "eval_progress"
     out.mkdir(parents=True, exist_ok=True)

@@ -88,6 +88,7 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
     assert metrics["episodes"] == json.loads((run / "split.json").read_text())["val"]
     for m in metrics["per_episode"].values():
         assert -1.0 <= m["spearman"] <= 1.0 and 0.0 <= m["backward_fraction"] <= 1.0
+        assert m["sensitivity_observation"] > 0.0 and m["sensitivity_action"] > 0.0  # the full model reads both
     assert (run / "eval_progress" / "progress_curves.png").exists()
     assert (run / "eval_progress" / "progress_similarity.png").exists()
     saved = json.loads((run / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
@@ -158,6 +159,10 @@ def test_every_variant_trains_a_step(labeled: Path, tmp_path: Path) -> None:
         assert res.steps == 2 and all(torch.isfinite(torch.tensor(r["total"])) for r in res.losses)
     # the learned-text run evaluates with its saved vocabulary
     assert main(["eval", str(tmp_path / "v5"), str(labeled), "--stage", "progress"]) == 0
+    # the time-only variant never reads observations or actions: the evidence checks are exactly 0
+    assert main(["eval", str(tmp_path / "v3"), str(labeled), "--stage", "progress"]) == 0
+    overall = json.loads((tmp_path / "v3" / "eval_progress" / "metrics.json").read_text())["overall"]
+    assert overall["sensitivity_observation"] == 0.0 and overall["sensitivity_action"] == 0.0
 
 
 def test_committed_configs_load() -> None:
