@@ -53,6 +53,9 @@ class SSDTPEConfig:
     mamba_dt_max: float = 0.1
     lstm_hidden: int | None = None  # "lstm" ablation: LSTMCell width (None -> D)
     transformer_context: int = 16  # K, "transformer" ablation attends causally over its last K inputs R
+    # eq:progress_evidence_attention: Z_t = FFN(U_t) as printed (False), or U_t + FFN(LN(U_t)) (True). With the
+    # residual, Z_t sums every step's increments, s_t becomes a step counter and E_t is ignored (README: stage 1)
+    ffn_residual: bool = False
 
     # Progress-source control ("time-only" variant, DESIGN.md section 6).
     inputs: str = "full"  # one of INPUTS; "time_only" replaces E_t by an embedding of t / mean_episode_length
@@ -170,6 +173,7 @@ class SSDTPEConfig:
         if unknown:
             raise ValueError(f"unknown SSDTPEConfig keys {unknown}; expected a subset of {sorted(known)}")
         kwargs = dict(data)
+        kwargs.setdefault("ffn_residual", True)  # checkpoints from before the switch used the residual
         if "image_size" in kwargs:
             kwargs["image_size"] = tuple(kwargs["image_size"])
         return cls(**kwargs)
@@ -495,8 +499,9 @@ class ProgressAttention(nn.Module):
     """Z_t = FFN(P~_t + Attn(Q = P~_t, K = E_t, V = E_t)), shared by all aggregators.
 
     Norms the paper does not print: the query goes through a LayerNorm (pre-norm; the
-    residual stays on the raw P~_t as printed) and the FFN is pre-norm with its own
-    residual, Z = U + FFN(LN(U)), U = P~_t + Attn(...). E_t is already normalised by psi_e.
+    residual stays on the raw P~_t as printed) and so does the FFN input, Z = FFN(LN(U)),
+    U = P~_t + Attn(...). E_t is already normalised by psi_e. ``ffn_residual`` adds
+    U + FFN(LN(U)) instead (not printed; it turns Z_t into a running sum).
     """
 
     def __init__(self, cfg: SSDTPEConfig) -> None:
@@ -505,10 +510,12 @@ class ProgressAttention(nn.Module):
         self.attn = nn.MultiheadAttention(cfg.hidden, cfg.heads, batch_first=True)
         self.ln_ffn = nn.LayerNorm(cfg.hidden)
         self.ffn = MLP(cfg.hidden, cfg.ffn_mult)
+        self.residual = cfg.ffn_residual
 
     def forward(self, p_tilde: Tensor, evidence: Tensor) -> Tensor:
         u = p_tilde + self.attn(self.ln_q(p_tilde), evidence, evidence, need_weights=False)[0]  # (B, P, D)
-        return u + self.ffn(self.ln_ffn(u))  # (B, P, D) Z_t
+        z = self.ffn(self.ln_ffn(u))  # (B, P, D)
+        return u + z if self.residual else z  # Z_t
 
 
 # ----------------------------------------------------------------------------------------

@@ -64,8 +64,8 @@ def window(batch: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]
     return out
 
 
-VARIANTS = [dict(aggregator=a) for a in AGGREGATORS] + [dict(inputs="time_only")]
-IDS = [*AGGREGATORS, "time_only"]
+VARIANTS = [dict(aggregator=a) for a in AGGREGATORS] + [dict(inputs="time_only"), dict(ffn_residual=True)]
+IDS = [*AGGREGATORS, "time_only", "ffn_residual"]
 
 
 @pytest.mark.parametrize("overrides", VARIANTS, ids=IDS)
@@ -270,6 +270,28 @@ def test_config_roundtrip_and_defaults() -> None:
     assert SSDTPEConfig.cpu_preset(prefix_dim=24).prefix_width == 24
     with pytest.raises(ValueError, match="bogus"):
         SSDTPEConfig.from_dict({"bogus": 1})
+
+
+def test_configs_saved_before_the_ffn_switch_keep_the_residual() -> None:
+    """Run configs written before ``ffn_residual`` existed were trained with U + FFN(LN(U))."""
+    old = SSDTPEConfig.cpu_preset().to_dict()
+    del old["ffn_residual"]
+    assert SSDTPEConfig.from_dict(old).ffn_residual is True
+    assert SSDTPEConfig().ffn_residual is False  # the paper's Z_t = FFN(U_t)
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_progress_attention_is_the_printed_formula(residual: bool) -> None:
+    """Z_t = FFN(LN(U)) (paper, plus the pre-norm), or U + FFN(LN(U)); U = P~ + Attn(LN(P~), E, E)."""
+    from prowam_model.ss_dtpe import ProgressAttention
+
+    torch.manual_seed(0)
+    block = ProgressAttention(tiny_cfg(ffn_residual=residual))
+    p_tilde, evidence = torch.randn(2, 3, 16), torch.randn(2, 5, 16)
+    with torch.no_grad():
+        u = p_tilde + block.attn(block.ln_q(p_tilde), evidence, evidence, need_weights=False)[0]
+        ffn = block.ffn.proj(torch.nn.functional.gelu(block.ffn.fc(block.ln_ffn(u))))
+        torch.testing.assert_close(block(p_tilde, evidence), u + ffn if residual else ffn)
 
 
 def test_model_rejects_wrong_image_size() -> None:
