@@ -53,8 +53,8 @@ class SSDTPEConfig:
     mamba_dt_max: float = 0.1
     lstm_hidden: int | None = None  # "lstm" ablation: LSTMCell width (None -> D)
     transformer_context: int = 16  # K, "transformer" ablation attends causally over its last K inputs R
-    # eq:progress_evidence_attention: Z_t = FFN(U_t) as printed (False), or U_t + FFN(LN(U_t)) (True). With the
-    # residual, Z_t sums every step's increments, s_t becomes a step counter and E_t is ignored (README: stage 1)
+    # eq:progress_evidence_attention: Z_t = FFN(U_t) as printed (False), or U_t + FFN(LN(U_t)) (True, not
+    # printed; Z_t then is a running sum of per-step increments, a step counter from initialisation on)
     ffn_residual: bool = False
 
     # Progress-source control ("time-only" variant, DESIGN.md section 6).
