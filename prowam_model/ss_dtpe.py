@@ -53,9 +53,10 @@ class SSDTPEConfig:
     mamba_dt_max: float = 0.1
     lstm_hidden: int | None = None  # "lstm" ablation: LSTMCell width (None -> D)
     transformer_context: int = 16  # K, "transformer" ablation attends causally over its last K inputs R
-    # eq:progress_evidence_attention: Z_t = FFN(U_t) as printed (False), or U_t + FFN(LN(U_t)) (True, not
-    # printed; Z_t then is a running sum of per-step increments, a step counter from initialisation on)
-    ffn_residual: bool = False
+    # eq:progress_evidence_attention: Z_t = U_t + FFN(LN(U_t)) (True), or FFN(LN(U_t)) as literally printed
+    # (False: trains less stably here, README "What stage 1 learns"). With the residual Z_t is a running sum of
+    # per-step increments, so s_t rises with t from initialisation on
+    ffn_residual: bool = True
 
     # Progress-source control ("time-only" variant, DESIGN.md section 6).
     inputs: str = "full"  # one of INPUTS; "time_only" replaces E_t by an embedding of t / mean_episode_length
@@ -173,7 +174,7 @@ class SSDTPEConfig:
         if unknown:
             raise ValueError(f"unknown SSDTPEConfig keys {unknown}; expected a subset of {sorted(known)}")
         kwargs = dict(data)
-        kwargs.setdefault("ffn_residual", True)  # checkpoints from before the switch used the residual
+        kwargs.setdefault("ffn_residual", True)  # run configs from before the switch: the residual
         if "image_size" in kwargs:
             kwargs["image_size"] = tuple(kwargs["image_size"])
         return cls(**kwargs)
@@ -499,9 +500,9 @@ class ProgressAttention(nn.Module):
     """Z_t = FFN(P~_t + Attn(Q = P~_t, K = E_t, V = E_t)), shared by all aggregators.
 
     Norms the paper does not print: the query goes through a LayerNorm (pre-norm; the
-    residual stays on the raw P~_t as printed) and so does the FFN input, Z = FFN(LN(U)),
-    U = P~_t + Attn(...). E_t is already normalised by psi_e. ``ffn_residual`` adds
-    U + FFN(LN(U)) instead (not printed; it turns Z_t into a running sum).
+    residual stays on the raw P~_t as printed) and the FFN is pre-norm with its own
+    residual, Z = U + FFN(LN(U)), U = P~_t + Attn(...). E_t is already normalised by psi_e.
+    ``ffn_residual = False`` drops that residual, Z = FFN(LN(U)), the formula as printed.
     """
 
     def __init__(self, cfg: SSDTPEConfig) -> None:

@@ -64,8 +64,8 @@ def window(batch: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]
     return out
 
 
-VARIANTS = [dict(aggregator=a) for a in AGGREGATORS] + [dict(inputs="time_only"), dict(ffn_residual=True)]
-IDS = [*AGGREGATORS, "time_only", "ffn_residual"]
+VARIANTS = [dict(aggregator=a) for a in AGGREGATORS] + [dict(inputs="time_only"), dict(ffn_residual=False)]
+IDS = [*AGGREGATORS, "time_only", "no_ffn_residual"]
 
 
 @pytest.mark.parametrize("overrides", VARIANTS, ids=IDS)
@@ -277,7 +277,8 @@ def test_configs_saved_before_the_ffn_switch_keep_the_residual() -> None:
     old = SSDTPEConfig.cpu_preset().to_dict()
     del old["ffn_residual"]
     assert SSDTPEConfig.from_dict(old).ffn_residual is True
-    assert SSDTPEConfig().ffn_residual is False  # the paper's Z_t = FFN(U_t)
+    literal = SSDTPEConfig.cpu_preset(ffn_residual=False).to_dict()
+    assert SSDTPEConfig.from_dict(literal).ffn_residual is False  # a saved False stays False
 
 
 @pytest.mark.parametrize("residual", [False, True])
