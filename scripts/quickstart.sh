@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job end to end on the committed sample data (nothing to invent), about 15
+# The main job end to end on the committed sample data (nothing to invent), about 10
 # minutes on 2 CPU cores:
 #   ingest the MCAP sample into runs/sample/dataset, label it (interaction-anchor gate
 #   targets, instruction-prefix targets) and show what was written;
