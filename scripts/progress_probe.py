@@ -97,20 +97,18 @@ def run_fold(
     dataset: Path, out: Path, model_cfg: SSDTPEConfig, train_cfg: TrainConfig, stages: dict[int, np.ndarray]
 ) -> dict:
     """Train the variants (unless already trained in ``out``) and probe them on this split."""
-    from scipy.stats import spearmanr
-
     from prowam_model.data import load_episodes
-    from prowam_model.eval_progress import _text_encoder, load_run, rollout
+    from prowam_model.eval_progress import _text_encoder, load_run, progress_metrics, rollout
     from prowam_model.train_progress import task_text, train_progress
 
     counts: dict[str, tuple[int, int]] = {}
     spearman: dict[str, float] = {}
+    episodes = load_episodes(dataset, train_cfg.image_key or None, tuple(model_cfg.image_size))  # same for all
     for label, (folder, change) in VARIANTS.items():
         run = out / folder
         if not (run / "checkpoints" / "last").exists():
             train_progress(dataset, run, dataclasses.replace(model_cfg, **change), train_cfg)
         config, model, _ = load_run(run)
-        episodes = load_episodes(dataset, config.get("image_key") or None, tuple(model.encoder.cfg.image_size))
         text = task_text(_text_encoder(config), episodes, dataset)
         roll = {r.episode_index: r for r in rollout(model, episodes, text)}
         train_ids, val_ids = config["train_episodes"], config["val_episodes"]
@@ -120,7 +118,7 @@ def run_fold(
         z_tr = np.concatenate([roll[e].z for e in train_ids])
         z_te = np.concatenate([roll[e].z for e in val_ids])
         counts[label] = probe_accuracy(z_tr, y_tr, groups, z_te, y_te)
-        spearman[label] = float(np.mean([spearmanr(roll[e].s_hat, np.arange(len(roll[e].s_hat)))[0] for e in val_ids]))
+        spearman[label] = float(np.mean([progress_metrics(roll[e])["spearman"] for e in val_ids]))
         if folder == "mamba":
             # online time t / mean training length (what the time-only variant sees), and r_t = t / (T - 1),
             # which needs the episode's length T (unknown online): the stronger, privileged baseline
