@@ -104,7 +104,7 @@ def _progress(args: argparse.Namespace) -> int:
         f"{'episode':>7}  {'frames':>6}  {'spearman':>8}  {'kendall':>7}  {'backward':>8}  {'|s-mu|':>6}"
         f"  {'obs-frozen':>10}  {'act-mean':>8}"
     )
-    rows = [(ep, m) for ep, m in metrics["per_episode"].items()] + [("overall", metrics["overall"])]
+    rows = [*metrics["per_episode"].items(), ("overall", metrics["overall"])]
     for ep, m in rows:
         frames = m.get("frames", "")
         print(

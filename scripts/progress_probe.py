@@ -68,10 +68,10 @@ def probe_accuracy(
     """
     from sklearn.linear_model import LogisticRegression
     from sklearn.model_selection import GridSearchCV, LeaveOneGroupOut
-    from sklearn.pipeline import make_pipeline
+    from sklearn.pipeline import Pipeline, make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    def probe() -> object:
+    def probe() -> Pipeline:
         return make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000))
 
     fixed = probe().fit(x_train, y_train)
