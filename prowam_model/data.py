@@ -5,6 +5,15 @@ carrying the (detached) recurrent state from one window to the next; an episode
 that ends inside a window is padded (``valid`` False) and the next one starts the
 next window with ``is_first`` True, so a window never starts mid-episode with a
 fresh state and a row's text never changes inside a window.
+
+Time-warp augmentation (``speed_range``): each visit of an episode may replay it at a
+speed v drawn log-uniformly from the range, i.e. the frames round(k v) for k = 0, 1, ...
+(v > 1 skips frames, v < 1 repeats them), each with its own r_t, prefix target and
+a_{t-1}. The targets keep the recorded episode's progress, so a visit at speed v
+reaches r = 1 after (T - 1) / v steps and counting steps no longer predicts progress:
+the encoder has to read it from the observations and actions. Demonstrations of one
+task differ in speed far more than the generator's +-8 % in length; evaluation always
+replays at the recorded speed.
 """
 
 from __future__ import annotations
@@ -140,7 +149,7 @@ class Window:
     images: torch.Tensor  # float32 (B, W, 3, H, W) in [0, 1]
     prev_action: torch.Tensor  # (B, W, A)
     is_first: torch.Tensor  # bool (B, W)
-    t: torch.Tensor  # long (B, W) frame index in its episode
+    t: torch.Tensor  # long (B, W) step of the episode visit (its frame index unless time-warped)
     t_norm: torch.Tensor  # (B, W) t / mean training episode length
     r: torch.Tensor  # (B, W) r_t
     prefix_target: torch.Tensor  # (B, W, M_max)
@@ -160,9 +169,19 @@ class WindowStream:
     """
 
     def __init__(
-        self, episodes: list[EpisodeData], batch: int, window: int, seed: int, rows: range | None = None
+        self,
+        episodes: list[EpisodeData],
+        batch: int,
+        window: int,
+        seed: int,
+        rows: range | None = None,
+        speed_range: tuple[float, float] = (1.0, 1.0),
     ) -> None:
+        lo, hi = speed_range
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"speed_range = {speed_range} must satisfy 0 < low <= high")
         self.episodes = episodes
+        self.speed_range = (float(lo), float(hi))
         self.batch = batch  # B, the global number of rows
         self.window = window
         self.seed = seed
@@ -170,15 +189,26 @@ class WindowStream:
         if self.rows and not (0 <= self.rows[0] and self.rows[-1] < batch):
             raise ValueError(f"rows {self.rows} must lie in range({batch})")
         self.mean_length = float(np.mean([e.length for e in episodes]))
-        # per global row: the sequence of (episode position, start frame) windows, extended lazily
-        self._plans: dict[int, list[tuple[int, int]]] = {b: [] for b in self.rows}
+        # per global row: the sequence of (episode position, frames of the visit, start step) windows,
+        # extended lazily; the frames are the visit's recorded frame indices (time-warped or not)
+        self._plans: dict[int, list[tuple[int, np.ndarray, int]]] = {b: [] for b in self.rows}
         self._cycles = dict.fromkeys(self.rows, 0)
+
+    def visit_frames(self, length: int, speed: float) -> np.ndarray:
+        """Recorded frame indices of a visit at ``speed``: round(k v) for k = 0 .. floor((T - 1) / v)."""
+        steps = int(np.floor((length - 1) / speed + 1e-9)) + 1
+        return np.minimum(np.rint(np.arange(steps) * speed).astype(np.int64), length - 1)
 
     def _extend(self, row: int) -> None:
         rng = np.random.default_rng([self.seed, row, self._cycles[row]])
         self._cycles[row] += 1
-        for e in rng.permutation(len(self.episodes)).tolist():
-            self._plans[row].extend((e, s) for s in range(0, self.episodes[e].length, self.window))
+        order = rng.permutation(len(self.episodes)).tolist()
+        lo, hi = self.speed_range
+        for e in order:
+            # drawn only when augmenting, so that the schedule without it is unchanged
+            speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
+            frames = self.visit_frames(self.episodes[e].length, speed)
+            self._plans[row].extend((e, frames, s) for s in range(0, len(frames), self.window))
 
     def at(self, step: int) -> Window:
         """The windows of training step ``step`` (0-based), one per row of ``rows``."""
@@ -189,7 +219,7 @@ class WindowStream:
             rows.append(self._plans[b][step])
         return self._collate(rows)
 
-    def _collate(self, rows: list[tuple[int, int]]) -> Window:
+    def _collate(self, rows: list[tuple[int, np.ndarray, int]]) -> Window:
         w = self.window
         first = self.episodes[0]
         b = len(rows)
@@ -203,17 +233,18 @@ class WindowStream:
         valid = torch.zeros(b, w, dtype=torch.bool)
         episode = torch.zeros(b, dtype=torch.long)
         tasks = []
-        for i, (e, s) in enumerate(rows):
+        for i, (e, frames, s) in enumerate(rows):
             ep = self.episodes[e]
-            n = min(w, ep.length - s)
-            images[i, :n] = ep.images[s : s + n]
-            prev[i, :n] = ep.prev_action[s : s + n]
-            t[i, :n] = torch.arange(s, s + n)
+            n = min(w, len(frames) - s)
+            idx = torch.from_numpy(frames[s : s + n])  # recorded frames of steps s .. s + n - 1
+            images[i, :n] = ep.images[idx]
+            prev[i, :n] = ep.prev_action[idx]
+            t[i, :n] = torch.arange(s, s + n)  # steps of the visit (= frames without time warp)
             t[i, n:] = s + n - 1
-            r[i, :n] = ep.progress_time[s : s + n]
-            target[i, :n] = ep.prefix_target[s : s + n]
+            r[i, :n] = ep.progress_time[idx]
+            target[i, :n] = ep.prefix_target[idx]
             mask[i] = ep.prefix_mask
-            valid[i, :n] = ep.valid[s : s + n]
+            valid[i, :n] = ep.valid[idx]
             is_first[i, 0] = s == 0
             episode[i] = ep.episode_index
             tasks.append(ep.task)

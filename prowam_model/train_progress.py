@@ -77,6 +77,10 @@ class TrainConfig:
     seed: int = 0
     val_fraction: float = 0.2  # held-out episodes (at least one), drawn with seed
     val_episodes: tuple[int, ...] = ()  # explicit held-out episode indices (cross-validation); () = val_fraction
+    # Time-warp augmentation (data.py): each episode visit replayed at a speed drawn log-uniformly
+    # from [low, high] (frames round(k v)); (1, 1) = off. Not in the paper: it keeps the encoder
+    # from fitting r_t by counting steps.
+    speed_range: tuple[float, float] = (1.0, 1.0)
     checkpoint_every: int = 100
     log_every: int = 10
     image_key: str = ""  # camera feature; "" = the dataset's first camera
@@ -95,6 +99,9 @@ class TrainConfig:
             raise ValueError(f"val_fraction = {self.val_fraction} must be in (0, 1)")
         if len(set(self.val_episodes)) != len(self.val_episodes):
             raise ValueError(f"val_episodes = {list(self.val_episodes)} lists an episode twice")
+        low, high = self.speed_range
+        if not 0.0 < low <= high:
+            raise ValueError(f"speed_range = {list(self.speed_range)}: need 0 < low ({low}) <= high ({high})")
         if self.warmup_steps >= self.steps:
             raise ValueError(f"warmup_steps = {self.warmup_steps} must be below steps = {self.steps}")
 
@@ -396,7 +403,9 @@ def _train(
     )
     train_eps = [e for e in episodes if e.episode_index in train_ids]
     text = task_text(text_encoder, episodes, dataset)
-    stream = WindowStream(train_eps, train_cfg.batch_size, train_cfg.window, train_cfg.seed, rows=rows)
+    stream = WindowStream(
+        train_eps, train_cfg.batch_size, train_cfg.window, train_cfg.seed, rows=rows, speed_range=train_cfg.speed_range
+    )
     model_cfg = dataclasses.replace(model_cfg, mean_episode_length=stream.mean_length)
     action_dim = episodes[0].prev_action.shape[1]
     dtype = torch.float64 if train_cfg.precision == "fp64" else torch.float32

@@ -106,6 +106,8 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
         ("[train]\nval_episodes = [1, 1]\n", "val_episodes = \\[1, 1\\] lists an episode twice"),
         ("[train]\nval_episodes = [42]\n", "val_episodes \\[42\\] not in the dataset"),
         ("[train]\nval_episodes = 3\n", "val_episodes"),
+        ("[train]\nspeed_range = [2.0, 1.0]\n", "speed_range = \\[2.0, 1.0\\]: need 0 < low \\(2.0\\) <= high \\(1.0\\)"),
+        ("[train]\nspeed_range = [0.5]\n", "speed_range"),
     ],
 )
 def test_bad_config_one_line(

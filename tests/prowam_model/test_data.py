@@ -1,0 +1,97 @@
+"""WindowStream: episode-aware windows, and the time-warp augmentation (prowam_model/data.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from prowam_model.data import EpisodeData, WindowStream
+
+
+def episode(index: int, length: int) -> EpisodeData:
+    """Frames whose pixels, actions and targets all encode the frame index, so a window shows which it took."""
+    frames = torch.arange(length)
+    return EpisodeData(
+        episode_index=index,
+        task="pick",
+        images=(frames % 256).to(torch.uint8)[:, None, None, None].expand(length, 3, 2, 2).contiguous(),
+        prev_action=frames.float()[:, None].expand(length, 2).contiguous(),
+        prefix_target=torch.nn.functional.one_hot(frames * 4 // length, 4).float(),
+        prefix_mask=torch.ones(4, dtype=torch.bool),
+        progress_time=frames.float() / (length - 1),
+        valid=torch.ones(length, dtype=torch.bool),
+    )
+
+
+EPISODES = [episode(0, 40), episode(1, 53), episode(2, 31)]
+
+
+def walk(stream: WindowStream, row: int, steps: int) -> list[dict[str, torch.Tensor]]:
+    """Row ``row``'s valid frames over ``steps`` windows, split into episode visits."""
+    visits: list[dict[str, list[torch.Tensor]]] = []
+    for step in range(steps):
+        win = stream.at(step)
+        i = list(stream.rows).index(row)
+        if win.is_first[i, 0]:
+            visits.append({"frame": [], "t": [], "r": [], "episode": []})
+        v = win.valid[i]
+        visits[-1]["frame"].append(win.prev_action[i, v, 0].long())  # prev_action encodes the frame index
+        visits[-1]["t"].append(win.t[i, v])
+        visits[-1]["r"].append(win.r[i, v])
+        visits[-1]["episode"].append(win.episode[i].expand(int(v.sum())))
+    return [{k: torch.cat(x) for k, x in visit.items()} for visit in visits]
+
+
+def test_visit_frames_at_each_speed() -> None:
+    stream = WindowStream(EPISODES, 1, 8, seed=0)
+    np.testing.assert_array_equal(stream.visit_frames(10, 1.0), np.arange(10))
+    np.testing.assert_array_equal(stream.visit_frames(10, 2.0), [0, 2, 4, 6, 8])
+    np.testing.assert_array_equal(stream.visit_frames(5, 0.5), [0, 0, 1, 2, 2, 2, 3, 4, 4])  # rint: half to even
+    for speed in (0.37, 0.5, 1.0, 1.3, 2.0, 2.9):
+        frames = stream.visit_frames(40, speed)
+        assert frames[0] == 0 and frames[-1] <= 39 and frames[-1] > 39 - speed - 1
+        assert np.all(np.diff(frames) >= 0) and len(frames) == int((39) / speed + 1e-9) + 1
+
+
+def test_without_warp_every_visit_is_the_recorded_episode() -> None:
+    stream = WindowStream(EPISODES, 2, 8, seed=1)
+    for row in (0, 1):
+        visits = walk(stream, row, 40)
+        assert len(visits) >= 3
+        for visit in visits[:-1]:  # the last visit may be cut off by the step count
+            ep = EPISODES[int(visit["episode"][0])]
+            torch.testing.assert_close(visit["frame"], torch.arange(ep.length))
+            torch.testing.assert_close(visit["t"], torch.arange(ep.length))
+            torch.testing.assert_close(visit["r"], ep.progress_time)
+
+
+def test_time_warp_replays_visits_at_drawn_speeds_with_recorded_targets() -> None:
+    stream = WindowStream(EPISODES, 2, 8, seed=1, speed_range=(0.5, 2.0))
+    lengths = []
+    for row in (0, 1):
+        for visit in walk(stream, row, 60)[:-1]:
+            ep = EPISODES[int(visit["episode"][0])]
+            frames, n = visit["frame"], len(visit["frame"])
+            torch.testing.assert_close(visit["t"], torch.arange(n))  # steps of the visit
+            torch.testing.assert_close(visit["r"], ep.progress_time[frames])  # progress of the recorded frame
+            assert frames[0] == 0 and frames[-1] >= ep.length - 3 and bool(torch.all(frames.diff() >= 0))
+            speed = (ep.length - 1) / (n - 1)
+            assert 0.5 - 0.05 <= speed <= 2.0 + 0.1
+            lengths.append(n / ep.length)
+    assert max(lengths) / min(lengths) > 1.5  # visits differ in speed, so step counts do not give progress
+    win = stream.at(3)
+    frames = win.prev_action[..., 0].long()  # images, targets and r follow the same recorded frames
+    assert torch.equal(win.images[:, :, 0, 0, 0][win.valid], (frames.float() / 255.0)[win.valid])
+    # deterministic in (seed, row, step), and the same rows whichever process holds them
+    again = WindowStream(EPISODES, 2, 8, seed=1, speed_range=(0.5, 2.0), rows=range(1, 2))
+    for step in (0, 7, 30):
+        torch.testing.assert_close(again.at(step).prev_action[0], stream.at(step).prev_action[1])
+    other = WindowStream(EPISODES, 2, 8, seed=2, speed_range=(0.5, 2.0))
+    assert any(not torch.equal(other.at(s).t, stream.at(s).t) for s in range(20))
+
+
+@pytest.mark.parametrize("speed_range", [(0.0, 1.0), (2.0, 1.0), (-1.0, 2.0)])
+def test_bad_speed_range(speed_range: tuple[float, float]) -> None:
+    with pytest.raises(ValueError, match="speed_range"):
+        WindowStream(EPISODES, 1, 8, seed=0, speed_range=speed_range)
