@@ -53,10 +53,11 @@ class SSDTPEConfig:
     mamba_dt_max: float = 0.1
     lstm_hidden: int | None = None  # "lstm" ablation: LSTMCell width (None -> D)
     transformer_context: int = 16  # K, "transformer" ablation attends causally over its last K inputs R
-    # eq:progress_evidence_attention: Z_t = U_t + FFN(LN(U_t)) (True), or FFN(LN(U_t)) as literally printed
-    # (False: trains less stably here, README "What stage 1 learns"). With the residual Z_t is a running sum of
-    # per-step increments, so s_t rises with t from initialisation on
-    ffn_residual: bool = True
+    # eq:progress_evidence_attention: Z_t = FFN(LN(U_t)) as printed (False), or U_t + FFN(LN(U_t)) (True).
+    # With the residual, and P~_t = Z_{t-1} + ... of eq:progress_memory_update, Z_t is a running sum that grows
+    # with t (std ~1500 after 100 frames on the sample): a built-in clock whose size drowns the evidence
+    # (README "What stage 1 learns"). Run configs saved before this switch existed load with True.
+    ffn_residual: bool = False
 
     # Progress-source control ("time-only" variant, DESIGN.md section 6).
     inputs: str = "full"  # one of INPUTS; "time_only" replaces E_t by an embedding of t / mean_episode_length
@@ -500,9 +501,10 @@ class ProgressAttention(nn.Module):
     """Z_t = FFN(P~_t + Attn(Q = P~_t, K = E_t, V = E_t)), shared by all aggregators.
 
     Norms the paper does not print: the query goes through a LayerNorm (pre-norm; the
-    residual stays on the raw P~_t as printed) and the FFN is pre-norm with its own
-    residual, Z = U + FFN(LN(U)), U = P~_t + Attn(...). E_t is already normalised by psi_e.
-    ``ffn_residual = False`` drops that residual, Z = FFN(LN(U)), the formula as printed.
+    residual stays on the raw P~_t as printed) and the FFN is pre-norm, Z = FFN(LN(U)),
+    U = P~_t + Attn(...). E_t is already normalised by psi_e. ``ffn_residual = True`` adds
+    a residual around the FFN, Z = U + FFN(LN(U)) (the default before; it makes Z_t a
+    running sum over time).
     """
 
     def __init__(self, cfg: SSDTPEConfig) -> None:

@@ -111,7 +111,9 @@ def load_config(path: Path | None) -> tuple[SSDTPEConfig, TrainConfig]:
     from prowam_data.tomlconfig import check_keys, dataclass_from
 
     if path is None:  # the CPU default, as configs/progress_cpu.toml
-        return SSDTPEConfig.cpu_preset(), TrainConfig(steps=1200, lr=1e-3, checkpoint_every=200)
+        return SSDTPEConfig.cpu_preset(), TrainConfig(
+            steps=1200, lr=1e-3, checkpoint_every=200, speed_range=(0.67, 1.5)
+        )
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as err:

@@ -64,8 +64,8 @@ def window(batch: dict[str, torch.Tensor], sl: slice) -> dict[str, torch.Tensor]
     return out
 
 
-VARIANTS = [dict(aggregator=a) for a in AGGREGATORS] + [dict(inputs="time_only"), dict(ffn_residual=False)]
-IDS = [*AGGREGATORS, "time_only", "no_ffn_residual"]
+VARIANTS = [dict(aggregator=a) for a in AGGREGATORS] + [dict(inputs="time_only"), dict(ffn_residual=True)]
+IDS = [*AGGREGATORS, "time_only", "ffn_residual"]
 
 
 @pytest.mark.parametrize("overrides", VARIANTS, ids=IDS)

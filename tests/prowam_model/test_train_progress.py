@@ -38,7 +38,7 @@ steps = 30
 batch_size = 2
 window = 8
 lr = 3e-3
-checkpoint_every = 30
+checkpoint_every = 1
 log_every = 1
 """
 
@@ -72,6 +72,30 @@ def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path) -> No
         train_progress(labeled, tmp_path / "full", TINY, TINY_TRAIN)
 
 
+def loss_on_training_windows(run: Path, dataset: Path, checkpoint: str) -> float:
+    """Mean total loss of a checkpoint over the run's own training windows (all steps, state carried)."""
+    from prowam_model.data import WindowStream, load_episodes
+    from prowam_model.eval_progress import _text_encoder, load_run
+    from prowam_model.train_progress import task_text, window_losses
+
+    config, model, _ = load_run(run, run / "checkpoints" / checkpoint)
+    cfg, train = model.encoder.cfg, config["train"]
+    episodes = [
+        e for e in load_episodes(dataset, None, tuple(cfg.image_size)) if e.episode_index in config["train_episodes"]
+    ]
+    text = task_text(_text_encoder(config), episodes, dataset)
+    stream = WindowStream(
+        episodes, train["batch_size"], train["window"], train["seed"], speed_range=tuple(train["speed_range"])
+    )
+    state = model.encoder.initial_state(train["batch_size"])
+    totals = []
+    with torch.no_grad():
+        for step in range(train["steps"]):
+            parts, state = window_losses(model, cfg, stream.at(step), text, state, torch.device("cpu"))
+            totals.append(float(parts["total"]))
+    return sum(totals) / len(totals)
+
+
 def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(CONFIG_TOML)
@@ -80,9 +104,10 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
     assert "trained" in capsys.readouterr().out
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert len(log) == 30
-    first = sum(r["total"] for r in log[:5]) / 5
-    last = sum(r["total"] for r in log[-5:]) / 5
-    assert last < first, (first, last)
+    # the same windows before and after: the logged per-step losses are of different windows (episode
+    # starts first, which are easy), so comparing the first and last logged steps would mix data and fit
+    first, last = (loss_on_training_windows(run, labeled, c) for c in ("000001", "000030"))
+    assert last < 0.8 * first, (first, last)
     assert main(["eval", str(run), str(labeled), "--stage", "progress"]) == 0
     metrics = json.loads((run / "eval_progress" / "metrics.json").read_text())
     assert metrics["episodes"] == json.loads((run / "split.json").read_text())["val"]
@@ -106,7 +131,10 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
         ("[train]\nval_episodes = [1, 1]\n", "val_episodes = \\[1, 1\\] lists an episode twice"),
         ("[train]\nval_episodes = [42]\n", "val_episodes \\[42\\] not in the dataset"),
         ("[train]\nval_episodes = 3\n", "val_episodes"),
-        ("[train]\nspeed_range = [2.0, 1.0]\n", "speed_range = \\[2.0, 1.0\\]: need 0 < low \\(2.0\\) <= high \\(1.0\\)"),
+        (
+            "[train]\nspeed_range = [2.0, 1.0]\n",
+            "speed_range = \\[2.0, 1.0\\]: need 0 < low \\(2.0\\) <= high \\(1.0\\)",
+        ),
         ("[train]\nspeed_range = [0.5]\n", "speed_range"),
     ],
 )
