@@ -11,9 +11,8 @@ speed v drawn log-uniformly from the range, i.e. the frames round(k v) for k = 0
 (v > 1 skips frames, v < 1 repeats them), each with its own r_t, prefix target and
 a_{t-1}. The targets keep the recorded episode's progress, so a visit at speed v
 reaches r = 1 after (T - 1) / v steps and counting steps no longer predicts progress:
-the encoder has to read it from the observations and actions. Demonstrations of one
-task differ in speed far more than the generator's +-8 % in length; evaluation always
-replays at the recorded speed.
+the encoder has to read it from the observations and actions (README, "What stage 1
+learns on the sample"). Evaluation always replays at the recorded speed.
 """
 
 from __future__ import annotations
