@@ -141,6 +141,12 @@ def split_episodes(
     return sorted(order[n_val:]), sorted(order[:n_val])
 
 
+def visit_frames(length: int, speed: float) -> np.ndarray:
+    """Recorded frame indices of a visit at ``speed``: round(k v) for k = 0 .. floor((T - 1) / v)."""
+    steps = int(np.floor((length - 1) / speed + 1e-9)) + 1
+    return np.minimum(np.rint(np.arange(steps) * speed).astype(np.int64), length - 1)
+
+
 @dataclass
 class Window:
     """One training window per batch row (padded frames have valid False)."""
@@ -193,11 +199,6 @@ class WindowStream:
         self._plans: dict[int, list[tuple[int, np.ndarray, int]]] = {b: [] for b in self.rows}
         self._cycles = dict.fromkeys(self.rows, 0)
 
-    def visit_frames(self, length: int, speed: float) -> np.ndarray:
-        """Recorded frame indices of a visit at ``speed``: round(k v) for k = 0 .. floor((T - 1) / v)."""
-        steps = int(np.floor((length - 1) / speed + 1e-9)) + 1
-        return np.minimum(np.rint(np.arange(steps) * speed).astype(np.int64), length - 1)
-
     def _extend(self, row: int) -> None:
         rng = np.random.default_rng([self.seed, row, self._cycles[row]])
         self._cycles[row] += 1
@@ -206,7 +207,7 @@ class WindowStream:
         for e in order:
             # drawn only when augmenting, so that the schedule without it is unchanged
             speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
-            frames = self.visit_frames(self.episodes[e].length, speed)
+            frames = visit_frames(self.episodes[e].length, speed)
             self._plans[row].extend((e, frames, s) for s in range(0, len(frames), self.window))
 
     def at(self, step: int) -> Window:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from prowam_model.data import EpisodeData, WindowStream
+from prowam_model.data import EpisodeData, WindowStream, visit_frames
 
 
 def episode(index: int, length: int) -> EpisodeData:
@@ -44,12 +44,11 @@ def walk(stream: WindowStream, row: int, steps: int) -> list[dict[str, torch.Ten
 
 
 def test_visit_frames_at_each_speed() -> None:
-    stream = WindowStream(EPISODES, 1, 8, seed=0)
-    np.testing.assert_array_equal(stream.visit_frames(10, 1.0), np.arange(10))
-    np.testing.assert_array_equal(stream.visit_frames(10, 2.0), [0, 2, 4, 6, 8])
-    np.testing.assert_array_equal(stream.visit_frames(5, 0.5), [0, 0, 1, 2, 2, 2, 3, 4, 4])  # rint: half to even
+    np.testing.assert_array_equal(visit_frames(10, 1.0), np.arange(10))
+    np.testing.assert_array_equal(visit_frames(10, 2.0), [0, 2, 4, 6, 8])
+    np.testing.assert_array_equal(visit_frames(5, 0.5), [0, 0, 1, 2, 2, 2, 3, 4, 4])  # rint: half to even
     for speed in (0.37, 0.5, 1.0, 1.3, 2.0, 2.9):
-        frames = stream.visit_frames(40, speed)
+        frames = visit_frames(40, speed)
         assert frames[0] == 0 and frames[-1] <= 39 and frames[-1] > 39 - speed - 1
         assert np.all(np.diff(frames) >= 0) and len(frames) == int((39) / speed + 1e-9) + 1
 
