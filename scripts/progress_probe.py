@@ -17,6 +17,12 @@ one fold, so folds can train in parallel processes (then run without ``--fold`` 
 
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe_cv --folds 5
+
+Another generated dataset (``sample_data/generate.py --seed 7 --episodes 100``, ingested and
+labeled like the sample) gives a development split that the sample never sees:
+
+    .venv/bin/python scripts/progress_probe.py DEV/dataset --ground-truth DEV/gen/ground_truth.json \
+        --train-episodes 0-7 --only mamba --seed 1 --out runs/probe_dev_s1
 """
 
 from __future__ import annotations
@@ -40,9 +46,11 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 REPO = Path(__file__).resolve().parents[1]
 
 
-def stage_labels(dataset: Path) -> dict[int, np.ndarray]:
-    """Ground-truth stage index per frame of each episode, from sample_data/ground_truth.json."""
-    gt = json.loads((REPO / "sample_data" / "ground_truth.json").read_text())
+def stage_labels(
+    dataset: Path, ground_truth: Path = REPO / "sample_data" / "ground_truth.json"
+) -> dict[int, np.ndarray]:
+    """Ground-truth stage index per frame of each episode, from the generator's ground_truth.json."""
+    gt = json.loads(ground_truth.read_text())
     meta = json.loads((dataset / "meta" / "prowam.json").read_text())["ingest"]["episodes"]
     names = ["approach", "grasp", "transport", "place", "retreat"]
     out = {}
@@ -94,7 +102,12 @@ def folds_of(episodes: list[int], k: int) -> list[list[int]]:
 
 
 def run_fold(
-    dataset: Path, out: Path, model_cfg: SSDTPEConfig, train_cfg: TrainConfig, stages: dict[int, np.ndarray]
+    dataset: Path,
+    out: Path,
+    model_cfg: SSDTPEConfig,
+    train_cfg: TrainConfig,
+    stages: dict[int, np.ndarray],
+    variants: tuple[str, ...] = tuple(VARIANTS),
 ) -> dict:
     """Train the variants (unless already trained in ``out``) and probe them on this split."""
     from prowam_model.data import load_episodes
@@ -104,7 +117,8 @@ def run_fold(
     counts: dict[str, tuple[int, int]] = {}
     spearman: dict[str, float] = {}
     episodes = load_episodes(dataset, train_cfg.image_key or None, tuple(model_cfg.image_size))  # same for all
-    for label, (folder, change) in VARIANTS.items():
+    for label in variants:
+        folder, change = VARIANTS[label]
         run = out / folder
         if not (run / "checkpoints" / "last").exists():
             train_progress(dataset, run, dataclasses.replace(model_cfg, **change), train_cfg)
@@ -119,7 +133,7 @@ def run_fold(
         z_te = np.concatenate([roll[e].z for e in val_ids])
         counts[label] = probe_accuracy(z_tr, y_tr, groups, z_te, y_te)
         spearman[label] = float(np.mean([progress_metrics(roll[e])["spearman"] for e in val_ids]))
-        if folder == "mamba":
+        if label == variants[0]:
             # online time t / mean training length (what the time-only variant sees), and r_t = t / (T - 1),
             # which needs the episode's length T (unknown online): the stronger, privileged baseline
             mean_len = float(np.mean([len(stages[e]) for e in train_ids]))
@@ -146,15 +160,38 @@ def main() -> int:
         "--folds", type=int, default=0, help="K-fold over episodes (each held out once); 0 = the config's split"
     )
     ap.add_argument("--fold", type=int, help="only this fold (0-based), e.g. to train folds in parallel processes")
+    ap.add_argument(
+        "--ground-truth",
+        type=Path,
+        default=REPO / "sample_data" / "ground_truth.json",
+        help="the generator's ground_truth.json of DATASET (default: the committed sample's)",
+    )
+    ap.add_argument(
+        "--train-episodes", help="one split instead of folds: train on these (e.g. 0-7), hold out all others"
+    )
+    ap.add_argument("--seed", type=int, help="training seed (default: the config's)")
+    ap.add_argument("--only", choices=sorted(v for v, _ in VARIANTS.values()), nargs="+", help="train only these")
     args = ap.parse_args()
-    stages = stage_labels(args.dataset)
+    stages = stage_labels(args.dataset, args.ground_truth)
     model_cfg, train_cfg = load_config(args.config)
     if args.steps:
         train_cfg = dataclasses.replace(train_cfg, steps=args.steps)
+    if args.seed is not None:
+        train_cfg = dataclasses.replace(train_cfg, seed=args.seed)
+    variants = tuple(label for label, (folder, _) in VARIANTS.items() if not args.only or folder in args.only)
     if args.folds == 1 or args.folds < 0 or (args.fold is not None and not 0 <= args.fold < args.folds):
         ap.error(f"--folds {args.folds} --fold {args.fold}: need folds >= 2 and 0 <= fold < folds")
-    if args.folds:
-        ids = [e.episode_index for e in load_episodes(args.dataset, None, (8, 8))]
+    ids = [e.episode_index for e in load_episodes(args.dataset, None, (8, 8))]
+    if args.train_episodes:
+        first, _, last = args.train_episodes.partition("-")
+        train_ids = set(range(int(first), int(last or first) + 1))
+        if not train_ids < set(ids):
+            ap.error(
+                f"--train-episodes {args.train_episodes}: need a proper subset of the episodes {min(ids)}-{max(ids)}"
+            )
+        train_cfg = dataclasses.replace(train_cfg, val_episodes=tuple(sorted(set(ids) - train_ids)))
+        splits = {None: list(train_cfg.val_episodes)}
+    elif args.folds:
         splits = {k: held for k, held in enumerate(folds_of(ids, args.folds)) if args.fold in (None, k)}
     else:
         splits = {None: list(train_cfg.val_episodes)}
@@ -162,13 +199,13 @@ def main() -> int:
     for k, held in splits.items():
         cfg = dataclasses.replace(train_cfg, val_episodes=tuple(held)) if k is not None else train_cfg
         out = args.out / f"fold{k}" if k is not None else args.out
-        res = run_fold(args.dataset, out, model_cfg, cfg, stages)
+        res = run_fold(args.dataset, out, model_cfg, cfg, stages, variants)
         print(f"fold {k}: held-out episodes {res['val_episodes']} ({res['frames']} frames)", flush=True)
         results.append(res)
     frames = sum(r["frames"] for r in results)
     table = {}
     print(f"{'linear probe on':<34} {'C = 1':>7} {'C by CV':>8}   held-out stage accuracy over {frames} frames")
-    for label in (*VARIANTS, *TIME_FEATURES):
+    for label in (*variants, *TIME_FEATURES):
         fixed, cv = (sum(r["correct"][label][i] for r in results) / frames for i in (0, 1))
         table[label] = {"C=1": fixed, "C_by_cv": cv}
         print(f"{label:<34} {fixed:7.3f} {cv:8.3f}")
@@ -176,7 +213,7 @@ def main() -> int:
         "mean held-out Spearman of s_t with time: "
         + ", ".join(
             f"{label.removeprefix('Z_t of ')} {np.mean([r['spearman'][label] for r in results]):.3f}"
-            for label in VARIANTS
+            for label in variants
         )
     )
     suffix = f"_fold{args.fold}" if args.fold is not None else ""

@@ -1,0 +1,57 @@
+"""scripts/progress_probe.py: ground-truth stages of the sample, folds, and the probe itself."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def probe() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("progress_probe", REPO / "scripts" / "progress_probe.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stage_labels_follow_the_generator_timeline(probe: ModuleType, sample_dataset: Path) -> None:
+    stages = probe.stage_labels(sample_dataset)
+    gt = json.loads((REPO / "sample_data" / "ground_truth.json").read_text())["episodes"]
+    meta = json.loads((sample_dataset / "meta" / "prowam.json").read_text())["ingest"]["episodes"]
+    assert sorted(stages) == list(range(len(gt)))
+    for k, labels in stages.items():
+        assert len(labels) == meta[k]["frames"]
+        assert np.all(np.diff(labels) >= 0) and set(labels.tolist()) == {0, 1, 2, 3, 4}  # in order, all five
+        # approach ends at the gripper close command: the first grasp frame is the first grid time after it
+        fps = meta[k]["sync"]["fps"]
+        t_rel = (meta[k]["start_t_ns"] + np.arange(len(labels)) * 1e9 / fps - gt[k]["start_t_ns"]) / 1e9
+        first_grasp = int(np.argmax(labels == 1))
+        close_s = next(s["start_s"] for s in gt[k]["stages"] if s["stage"] == "grasp")
+        assert t_rel[first_grasp] >= close_s and t_rel[first_grasp - 1] < close_s
+
+
+def test_folds_hold_out_every_episode_once(probe: ModuleType) -> None:
+    folds = probe.folds_of([3, 0, 1, 2, 4, 5, 6], 3)
+    assert folds == [[0, 1, 2], [3, 4], [5, 6]]
+    assert sorted(sum(probe.folds_of(list(range(10)), 5), [])) == list(range(10))
+
+
+def test_probe_reads_a_linear_code_and_not_noise(probe: ModuleType) -> None:
+    rng = np.random.default_rng(0)
+    groups = np.repeat(np.arange(4), 50)  # 4 training "episodes"
+    y = np.tile(np.repeat(np.arange(5), 10), 4)  # 5 ordered stages per episode
+    x = np.stack([y + 0.1 * rng.standard_normal(len(y)), rng.standard_normal(len(y))], 1)
+    y_test = np.repeat(np.arange(5), 10)
+    x_test = np.stack([y_test + 0.1 * rng.standard_normal(50), rng.standard_normal(50)], 1)
+    fixed, by_cv = probe.probe_accuracy(x, y, groups, x_test, y_test)
+    assert min(fixed, by_cv) >= 45  # stage is a linear function of feature 0 (C = 1 blurs the boundaries a little)
+    fixed, by_cv = probe.probe_accuracy(x[:, 1:], y, groups, x_test[:, 1:], y_test)
+    assert max(fixed, by_cv) < 25  # feature 1 is noise: near chance (10 of 50)
