@@ -13,6 +13,12 @@ a_{t-1}. The targets keep the recorded episode's progress, so a visit at speed v
 reaches r = 1 after (T - 1) / v steps and counting steps no longer predicts progress:
 the encoder has to read it from the observations and actions (README, "What stage 1
 learns on the sample"). Evaluation always replays at the recorded speed.
+
+With ``speed_segment_steps = S > 0`` the speed changes inside a visit: a new v is drawn
+every S steps (piecewise-constant speed, frames round(sum of the speeds so far)). One
+speed per visit can still be undone by estimating v once from the motion and counting;
+a speed that changes leaves only the evidence (the gripper closing, the arm stopping)
+to say where in the task the episode is.
 """
 
 from __future__ import annotations
@@ -147,6 +153,23 @@ def visit_frames(length: int, speed: float) -> np.ndarray:
     return np.minimum(np.rint(np.arange(steps) * speed).astype(np.int64), length - 1)
 
 
+def piecewise_visit_frames(length: int, speeds: np.ndarray, segment_steps: int) -> np.ndarray:
+    """Recorded frame indices of a visit whose speed is ``speeds[k // segment_steps]`` at step k.
+
+    Positions p_0 = 0, p_{k+1} = p_k + v_k, kept while p_k <= T - 1; frames round(p_k).
+    ``speeds`` must cover the visit: at least ceil(steps / segment_steps) of them, where
+    steps <= (T - 1) / min(speeds) + 1.
+    """
+    if segment_steps < 1:
+        raise ValueError(f"segment_steps = {segment_steps} must be >= 1")
+    per_step = np.repeat(np.asarray(speeds, dtype=np.float64), segment_steps)  # (K,) v_k
+    pos = np.concatenate([[0.0], np.cumsum(per_step)])  # (K + 1,) p_k
+    keep = pos <= length - 1 + 1e-9
+    if keep[-1]:
+        raise ValueError(f"{len(speeds)} speeds of {segment_steps} steps do not reach frame {length - 1}")
+    return np.minimum(np.rint(pos[keep]).astype(np.int64), length - 1)
+
+
 @dataclass
 class Window:
     """One training window per batch row (padded frames have valid False)."""
@@ -181,12 +204,16 @@ class WindowStream:
         seed: int,
         rows: range | None = None,
         speed_range: tuple[float, float] = (1.0, 1.0),
+        speed_segment_steps: int = 0,
     ) -> None:
         lo, hi = speed_range
         if not 0.0 < lo <= hi:
             raise ValueError(f"speed_range = {speed_range} must satisfy 0 < low <= high")
+        if speed_segment_steps < 0:
+            raise ValueError(f"speed_segment_steps = {speed_segment_steps} must be >= 0 (0 = one speed per visit)")
         self.episodes = episodes
         self.speed_range = (float(lo), float(hi))
+        self.speed_segment_steps = speed_segment_steps
         self.batch = batch  # B, the global number of rows
         self.window = window
         self.seed = seed
@@ -204,10 +231,17 @@ class WindowStream:
         self._cycles[row] += 1
         order = rng.permutation(len(self.episodes)).tolist()
         lo, hi = self.speed_range
+        seg = self.speed_segment_steps
         for e in order:
+            length = self.episodes[e].length
             # drawn only when augmenting, so that the schedule without it is unchanged
-            speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
-            frames = visit_frames(self.episodes[e].length, speed)
+            if hi > lo and seg:
+                pieces = -(-(int((length - 1) / lo) + 2) // seg)  # enough pieces at the lowest speed
+                speeds = np.exp(rng.uniform(np.log(lo), np.log(hi), size=pieces))
+                frames = piecewise_visit_frames(length, speeds, seg)
+            else:
+                speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
+                frames = visit_frames(length, speed)
             self._plans[row].extend((e, frames, s) for s in range(0, len(frames), self.window))
 
     def at(self, step: int) -> Window:

@@ -77,10 +77,12 @@ class TrainConfig:
     seed: int = 0
     val_fraction: float = 0.2  # held-out episodes (at least one), drawn with seed
     val_episodes: tuple[int, ...] = ()  # explicit held-out episode indices (cross-validation); () = val_fraction
-    # Time-warp augmentation (data.py): each episode visit replayed at a speed drawn log-uniformly
-    # from [low, high] (frames round(k v)); (1, 1) = off. Not in the paper: it keeps the encoder
-    # from fitting r_t by counting steps.
+    # Time-warp augmentation (data.py): episode visits replayed at speeds drawn log-uniformly
+    # from [low, high] (frames round(k v)), a new speed every speed_segment_steps steps or one
+    # per visit (0); (1, 1) = off. Not in the paper: it keeps the encoder from fitting r_t by
+    # counting steps.
     speed_range: tuple[float, float] = (1.0, 1.0)
+    speed_segment_steps: int = 0  # a new speed every this many steps of a visit; 0 = one speed per visit
     checkpoint_every: int = 100
     log_every: int = 10
     image_key: str = ""  # camera feature; "" = the dataset's first camera
@@ -102,6 +104,8 @@ class TrainConfig:
         low, high = self.speed_range
         if not 0.0 < low <= high:
             raise ValueError(f"speed_range = {list(self.speed_range)}: need 0 < low ({low}) <= high ({high})")
+        if self.speed_segment_steps < 0:
+            raise ValueError(f"speed_segment_steps = {self.speed_segment_steps} must be >= 0 (0 = one speed per visit)")
         if self.warmup_steps >= self.steps:
             raise ValueError(f"warmup_steps = {self.warmup_steps} must be below steps = {self.steps}")
 
@@ -112,7 +116,7 @@ def load_config(path: Path | None) -> tuple[SSDTPEConfig, TrainConfig]:
 
     if path is None:  # the CPU default, as configs/progress_cpu.toml
         return SSDTPEConfig.cpu_preset(), TrainConfig(
-            steps=1200, lr=1e-3, checkpoint_every=200, speed_range=(0.67, 1.5)
+            steps=1200, lr=1e-3, checkpoint_every=200, speed_range=(0.5, 2.0), speed_segment_steps=16
         )
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
@@ -406,7 +410,13 @@ def _train(
     train_eps = [e for e in episodes if e.episode_index in train_ids]
     text = task_text(text_encoder, episodes, dataset)
     stream = WindowStream(
-        train_eps, train_cfg.batch_size, train_cfg.window, train_cfg.seed, rows=rows, speed_range=train_cfg.speed_range
+        train_eps,
+        train_cfg.batch_size,
+        train_cfg.window,
+        train_cfg.seed,
+        rows=rows,
+        speed_range=train_cfg.speed_range,
+        speed_segment_steps=train_cfg.speed_segment_steps,
     )
     model_cfg = dataclasses.replace(model_cfg, mean_episode_length=stream.mean_length)
     action_dim = episodes[0].prev_action.shape[1]

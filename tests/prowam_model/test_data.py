@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from prowam_model.data import EpisodeData, WindowStream, visit_frames
+from prowam_model.data import EpisodeData, WindowStream, piecewise_visit_frames, visit_frames
 
 
 def episode(index: int, length: int) -> EpisodeData:
@@ -88,6 +88,43 @@ def test_time_warp_replays_visits_at_drawn_speeds_with_recorded_targets() -> Non
         torch.testing.assert_close(again.at(step).prev_action[0], stream.at(step).prev_action[1])
     other = WindowStream(EPISODES, 2, 8, seed=2, speed_range=(0.5, 2.0))
     assert any(not torch.equal(other.at(s).t, stream.at(s).t) for s in range(20))
+
+
+def test_piecewise_visit_frames() -> None:
+    # speeds 1, 2, 0.5, 1, 1 for 2 steps each: positions 0 1 2 4 6 6.5 7 8 9 (then 10 > T - 1 = 9)
+    np.testing.assert_array_equal(
+        piecewise_visit_frames(10, np.array([1.0, 2.0, 0.5, 1.0, 1.0]), 2), [0, 1, 2, 4, 6, 6, 7, 8, 9]
+    )
+    speeds = np.full(9, 1.25)  # constant speed (exact in binary): the frames of one speed per visit
+    np.testing.assert_array_equal(piecewise_visit_frames(40, speeds, 4), visit_frames(40, 1.25))
+    with pytest.raises(ValueError, match="do not reach frame 39"):
+        piecewise_visit_frames(40, np.ones(3), 4)
+    with pytest.raises(ValueError, match="segment_steps = 0"):
+        piecewise_visit_frames(40, np.ones(3), 0)
+
+
+def test_speed_changes_inside_a_visit_every_segment() -> None:
+    seg = 4
+    stream = WindowStream(EPISODES, 2, 8, seed=3, speed_range=(0.5, 2.0), speed_segment_steps=seg)
+    changed = 0
+    for row in (0, 1):
+        for visit in walk(stream, row, 60)[:-1]:
+            ep = EPISODES[int(visit["episode"][0])]
+            frames = visit["frame"]
+            torch.testing.assert_close(visit["t"], torch.arange(len(frames)))
+            torch.testing.assert_close(visit["r"], ep.progress_time[frames])
+            assert frames[0] == 0 and frames[-1] >= ep.length - 3 and bool(torch.all(frames.diff() >= 0))
+            # mean speed of each piece of seg steps, from the recorded frames it covered
+            piece = frames[: len(frames) // seg * seg].view(-1, seg).float()
+            rates = (piece[1:, 0] - piece[:-1, 0]) / seg
+            assert bool(torch.all((rates >= 0.5 - 0.3) & (rates <= 2.0 + 0.3)))
+            changed += int(rates.max() - rates.min() > 0.5)  # the speed moved inside this visit
+    assert changed >= 4
+    again = WindowStream(EPISODES, 2, 8, seed=3, speed_range=(0.5, 2.0), speed_segment_steps=seg)
+    for step in (0, 9, 31):
+        torch.testing.assert_close(again.at(step).prev_action, stream.at(step).prev_action)
+    with pytest.raises(ValueError, match="speed_segment_steps = -1"):
+        WindowStream(EPISODES, 1, 8, seed=0, speed_segment_steps=-1)
 
 
 @pytest.mark.parametrize("speed_range", [(0.0, 1.0), (2.0, 1.0), (-1.0, 2.0)])

@@ -85,7 +85,12 @@ def loss_on_training_windows(run: Path, dataset: Path, checkpoint: str) -> float
     ]
     text = task_text(_text_encoder(config), episodes, dataset)
     stream = WindowStream(
-        episodes, train["batch_size"], train["window"], train["seed"], speed_range=tuple(train["speed_range"])
+        episodes,
+        train["batch_size"],
+        train["window"],
+        train["seed"],
+        speed_range=tuple(train["speed_range"]),
+        speed_segment_steps=train["speed_segment_steps"],
     )
     state = model.encoder.initial_state(train["batch_size"])
     totals = []
@@ -136,6 +141,7 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
             "speed_range = \\[2.0, 1.0\\]: need 0 < low \\(2.0\\) <= high \\(1.0\\)",
         ),
         ("[train]\nspeed_range = [0.5]\n", "speed_range"),
+        ("[train]\nspeed_segment_steps = -2\n", "speed_segment_steps = -2 must be >= 0"),
     ],
 )
 def test_bad_config_one_line(
