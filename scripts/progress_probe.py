@@ -9,6 +9,9 @@ retreat) and reports its accuracy on the held-out episodes, next to the same pro
 time: t / mean training length (online) and r_t = t / (T - 1) (needs the episode's
 length). Every probe is reported at C = 1 and at the L2 strength picked by
 leave-one-training-episode-out cross-validation (held-out episodes never pick it).
+Per held-out episode it also prints how far Z_t moves when the last action dimension (the
+sample's gripper command) is held at its first value, next to Z_t's spread over the episode:
+whether a run reads the gripper decides its probe (README, "What stage 1 learns").
 
 The sample has 10 episodes, so one split holds out only 2 (about 220 frames: one frame
 is 0.5 %). ``--folds 5`` retrains everything on 5 splits that hold out every episode
@@ -38,6 +41,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
+    from prowam_model.data import EpisodeData
     from prowam_model.ss_dtpe import SSDTPEConfig
     from prowam_model.train_progress import TrainConfig
 
@@ -101,6 +105,13 @@ def folds_of(episodes: list[int], k: int) -> list[list[int]]:
     return [[int(e) for e in part] for part in np.array_split(sorted(episodes), k)]
 
 
+def hold_last_action(ep: EpisodeData) -> EpisodeData:
+    """``ep`` with the last action dimension of a_{t-1} (the sample's gripper command) held at its t = 1 value."""
+    prev = ep.prev_action.clone()  # row 0 is the start token's (unused) zero row
+    prev[:, -1] = prev[min(1, len(prev) - 1), -1]
+    return dataclasses.replace(ep, prev_action=prev)
+
+
 def run_fold(
     dataset: Path,
     out: Path,
@@ -116,6 +127,7 @@ def run_fold(
 
     counts: dict[str, tuple[int, int]] = {}
     spearman: dict[str, float] = {}
+    held_shift: dict[str, list[float]] = {}  # per held-out episode: mean |Z_t - Z_t(gripper held)|, Z_t's spread
     episodes = load_episodes(dataset, train_cfg.image_key or None, tuple(model_cfg.image_size))  # same for all
     for label in variants:
         folder, change = VARIANTS[label]
@@ -133,6 +145,9 @@ def run_fold(
         z_te = np.concatenate([roll[e].z for e in val_ids])
         counts[label] = probe_accuracy(z_tr, y_tr, groups, z_te, y_te)
         spearman[label] = float(np.mean([progress_metrics(roll[e])["spearman"] for e in val_ids]))
+        held = rollout(model, [hold_last_action(e) for e in episodes if e.episode_index in val_ids], text)
+        held_shift[label] = [float(np.abs(roll[h.episode_index].z - h.z).mean()) for h in held]
+        held_shift[label + " spread"] = [float(roll[h.episode_index].z.std(0).mean()) for h in held]
         if label == variants[0]:
             # online time t / mean training length (what the time-only variant sees), and r_t = t / (T - 1),
             # which needs the episode's length T (unknown online): the stronger, privileged baseline
@@ -143,7 +158,13 @@ def run_fold(
                 x_tr = np.concatenate([feature[e] for e in train_ids])
                 x_te = np.concatenate([feature[e] for e in val_ids])
                 counts[name] = probe_accuracy(x_tr, y_tr, groups, x_te, y_te)
-    return {"val_episodes": val_ids, "frames": int(len(y_te)), "correct": counts, "spearman": spearman}
+    return {
+        "val_episodes": val_ids,
+        "frames": int(len(y_te)),
+        "correct": counts,
+        "spearman": spearman,
+        "last_action_held_shift": held_shift,
+    }
 
 
 def main() -> int:
@@ -201,6 +222,12 @@ def main() -> int:
         out = args.out / f"fold{k}" if k is not None else args.out
         res = run_fold(args.dataset, out, model_cfg, cfg, stages, variants)
         print(f"fold {k}: held-out episodes {res['val_episodes']} ({res['frames']} frames)", flush=True)
+        for label in variants:
+            shift, spread = (res["last_action_held_shift"][label + x] for x in ("", " spread"))
+            print(
+                f"  {label}: |Z_t change| with the last action dim held {np.round(shift, 4).tolist()}"
+                f" (std of Z_t over the episode {np.round(spread, 2).tolist()})"
+            )
         results.append(res)
     frames = sum(r["frames"] for r in results)
     table = {}

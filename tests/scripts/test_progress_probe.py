@@ -9,6 +9,9 @@ from types import ModuleType
 
 import numpy as np
 import pytest
+import torch
+
+from prowam_model.data import EpisodeData
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -55,3 +58,20 @@ def test_probe_reads_a_linear_code_and_not_noise(probe: ModuleType) -> None:
     assert min(fixed, by_cv) >= 45  # stage is a linear function of feature 0 (C = 1 blurs the boundaries a little)
     fixed, by_cv = probe.probe_accuracy(x[:, 1:], y, groups, x_test[:, 1:], y_test)
     assert max(fixed, by_cv) < 25  # feature 1 is noise: near chance (10 of 50)
+
+
+def test_hold_last_action_freezes_only_the_gripper_column(probe: ModuleType) -> None:
+    prev = torch.arange(20, dtype=torch.float32).view(5, 4)  # (T, A), row 0 = the start row
+    ep = EpisodeData(
+        episode_index=0,
+        task="t",
+        images=torch.zeros(5, 3, 8, 8, dtype=torch.uint8),
+        prev_action=prev,
+        prefix_target=torch.zeros(5, 3),
+        prefix_mask=torch.ones(3, dtype=torch.bool),
+        progress_time=torch.linspace(0, 1, 5),
+        valid=torch.ones(5, dtype=torch.bool),
+    )
+    held = probe.hold_last_action(ep).prev_action
+    assert torch.equal(held[:, :3], prev[:, :3]) and torch.equal(held[:, 3], torch.full((5,), 7.0))
+    assert torch.equal(ep.prev_action, prev)  # the episode itself is unchanged
