@@ -17,8 +17,8 @@ learns on the sample"). Evaluation always replays at the recorded speed.
 With ``speed_segment_steps = S > 0`` the speed changes inside a visit: a new v is drawn
 every S steps (piecewise-constant speed, frames round(sum of the speeds so far)). One
 speed per visit can still be undone by estimating v once from the motion and counting;
-a speed that changes leaves only the evidence (the gripper closing, the arm stopping)
-to say where in the task the episode is.
+a speed that changes leaves only the evidence (such as the gripper closing) to say
+where in the task the episode is.
 """
 
 from __future__ import annotations

@@ -373,6 +373,19 @@ def train_progress(
         return _train(dataset, run, model_cfg, train_cfg, dist.device_for(device), resume, progress, stop_after)
 
 
+def training_stream(episodes: list[EpisodeData], train_cfg: TrainConfig, rows: range | None = None) -> WindowStream:
+    """The windows a run with ``train_cfg`` trains on (``rows``: this process's shard of the batch rows)."""
+    return WindowStream(
+        episodes,
+        train_cfg.batch_size,
+        train_cfg.window,
+        train_cfg.seed,
+        rows=rows,
+        speed_range=train_cfg.speed_range,
+        speed_segment_steps=train_cfg.speed_segment_steps,
+    )
+
+
 def _prepare_run(run: Path, resume: bool, config: dict[str, Any], train_cfg: TrainConfig) -> Path | None:
     """Rank 0: the checkpoint to resume from, after refusing a non-empty run without ``resume``."""
     ckpt = last_checkpoint(run) if resume else None
@@ -409,15 +422,7 @@ def _train(
     )
     train_eps = [e for e in episodes if e.episode_index in train_ids]
     text = task_text(text_encoder, episodes, dataset)
-    stream = WindowStream(
-        train_eps,
-        train_cfg.batch_size,
-        train_cfg.window,
-        train_cfg.seed,
-        rows=rows,
-        speed_range=train_cfg.speed_range,
-        speed_segment_steps=train_cfg.speed_segment_steps,
-    )
+    stream = training_stream(train_eps, train_cfg, rows)
     model_cfg = dataclasses.replace(model_cfg, mean_episode_length=stream.mean_length)
     action_dim = episodes[0].prev_action.shape[1]
     dtype = torch.float64 if train_cfg.precision == "fp64" else torch.float32

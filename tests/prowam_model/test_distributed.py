@@ -34,7 +34,7 @@ from prowam_cli.main import main
 from prowam_model import distributed as dist
 from prowam_model.data import WindowStream, load_episodes
 from prowam_model.losses import TempKeys, _masked_mean, loss_ord, loss_sem, loss_temp
-from prowam_model.train_progress import TrainConfig, load_config, train_progress
+from prowam_model.train_progress import TrainConfig, load_config, train_progress, training_stream
 
 # Window 16 over 100..118-frame episodes: steps 7 and 8 (run by two processes) hold
 # episode ends (rows with 3 to 16 valid frames) and new episodes' first windows; with
@@ -97,7 +97,7 @@ def test_two_processes_equal_one_process(labeled: Path, tmp_path: Path) -> None:
     # The steps run by two processes hold what a per-rank mean or ungathered candidates get wrong.
     split = json.loads((single / "split.json").read_text())
     episodes = [e for e in load_episodes(labeled, None, (32, 32)) if e.episode_index in split["train"]]
-    stream = WindowStream(episodes, train_cfg.batch_size, train_cfg.window, train_cfg.seed)
+    stream = training_stream(episodes, train_cfg)  # the windows of the single-process run
     wins = [stream.at(s) for s in range(RESUME_AT, train_cfg.steps)]
     assert any(w.valid[:2].sum() != w.valid[2:].sum() for w in wins)  # uneven valid frames per rank
     assert all(set(w.episode[:2].tolist()) != set(w.episode[2:].tolist()) for w in wins)  # cross-rank candidates

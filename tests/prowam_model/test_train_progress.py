@@ -74,28 +74,23 @@ def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path) -> No
 
 def loss_on_training_windows(run: Path, dataset: Path, checkpoint: str) -> float:
     """Mean total loss of a checkpoint over the run's own training windows (all steps, state carried)."""
-    from prowam_model.data import WindowStream, load_episodes
+    from prowam_data.tomlconfig import dataclass_from
+    from prowam_model.data import load_episodes
     from prowam_model.eval_progress import _text_encoder, load_run
-    from prowam_model.train_progress import task_text, window_losses
+    from prowam_model.train_progress import TrainConfig, task_text, training_stream, window_losses
 
     config, model, _ = load_run(run, run / "checkpoints" / checkpoint)
-    cfg, train = model.encoder.cfg, config["train"]
+    cfg = model.encoder.cfg
     episodes = [
         e for e in load_episodes(dataset, None, tuple(cfg.image_size)) if e.episode_index in config["train_episodes"]
     ]
     text = task_text(_text_encoder(config), episodes, dataset)
-    stream = WindowStream(
-        episodes,
-        train["batch_size"],
-        train["window"],
-        train["seed"],
-        speed_range=tuple(train["speed_range"]),
-        speed_segment_steps=train["speed_segment_steps"],
-    )
-    state = model.encoder.initial_state(train["batch_size"])
+    train_cfg = dataclass_from(TrainConfig, config["train"], "train", run / "config.json", ValueError)
+    stream = training_stream(episodes, train_cfg)
+    state = model.encoder.initial_state(train_cfg.batch_size)
     totals = []
     with torch.no_grad():
-        for step in range(train["steps"]):
+        for step in range(train_cfg.steps):
             parts, state = window_losses(model, cfg, stream.at(step), text, state, torch.device("cpu"))
             totals.append(float(parts["total"]))
     return sum(totals) / len(totals)

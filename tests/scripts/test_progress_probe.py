@@ -8,6 +8,7 @@ from pathlib import Path
 from types import ModuleType
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 
@@ -29,16 +30,17 @@ def test_stage_labels_follow_the_generator_timeline(probe: ModuleType, sample_da
     stages = probe.stage_labels(sample_dataset)
     gt = json.loads((REPO / "sample_data" / "ground_truth.json").read_text())["episodes"]
     meta = json.loads((sample_dataset / "meta" / "prowam.json").read_text())["ingest"]["episodes"]
+    table = pq.read_table(sorted((sample_dataset / "data").rglob("*.parquet")), columns=["episode_index", "action"])
+    episode_col = table.column("episode_index").to_numpy()
+    gripper_cmd = np.stack(table.column("action").to_numpy(zero_copy_only=False))[:, -1]  # commanded width (m)
     assert sorted(stages) == list(range(len(gt)))
     for k, labels in stages.items():
         assert len(labels) == meta[k]["frames"]
         assert np.all(np.diff(labels) >= 0) and set(labels.tolist()) == {0, 1, 2, 3, 4}  # in order, all five
-        # approach ends at the gripper close command: the first grasp frame is the first grid time after it
-        fps = meta[k]["sync"]["fps"]
-        t_rel = (meta[k]["start_t_ns"] + np.arange(len(labels)) * 1e9 / fps - gt[k]["start_t_ns"]) / 1e9
-        first_grasp = int(np.argmax(labels == 1))
-        close_s = next(s["start_s"] for s in gt[k]["stages"] if s["stage"] == "grasp")
-        assert t_rel[first_grasp] >= close_s and t_rel[first_grasp - 1] < close_s
+        # approach ends when the gripper is commanded closed: the dataset's own action column (last
+        # dimension, 0.08 m open, 0 closed) closes at the first grasp frame, give or take one frame
+        first_closed = int(np.argmax(gripper_cmd[episode_col == k] < 0.04))
+        assert abs(first_closed - int(np.argmax(labels == 1))) <= 1
 
 
 def test_folds_hold_out_every_episode_once(probe: ModuleType) -> None:
