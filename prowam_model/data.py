@@ -205,8 +205,12 @@ class WindowStream:
         rows: range | None = None,
         speed_range: tuple[float, float] = (1.0, 1.0),
         speed_segment_steps: int = 0,
+        action_noise_std: float = 0.0,
     ) -> None:
         lo, hi = speed_range
+        if not action_noise_std >= 0.0:
+            raise ValueError(f"action_noise_std = {action_noise_std} must be >= 0")
+        self.action_noise_std = float(action_noise_std)
         if not 0.0 < lo <= hi:
             raise ValueError(f"speed_range = {speed_range} must satisfy 0 < low <= high")
         if speed_segment_steps < 0:
@@ -251,7 +255,12 @@ class WindowStream:
             while len(self._plans[b]) <= step:
                 self._extend(b)
             rows.append(self._plans[b][step])
-        return self._collate(rows)
+        win = self._collate(rows)
+        if self.action_noise_std > 0.0:  # per (seed, row, step): the same on any shard
+            for i, b in enumerate(self.rows):
+                noise = np.random.default_rng([self.seed, b, step, 1]).standard_normal(win.prev_action.shape[1:])
+                win.prev_action[i] += torch.from_numpy(noise.astype(np.float32)) * self.action_noise_std
+        return win
 
     def _collate(self, rows: list[tuple[int, np.ndarray, int]]) -> Window:
         w = self.window

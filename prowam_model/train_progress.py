@@ -83,6 +83,13 @@ class TrainConfig:
     # counting steps.
     speed_range: tuple[float, float] = (1.0, 1.0)
     speed_segment_steps: int = 0  # a new speed every this many steps of a visit; 0 = one speed per visit
+    # Memory warm-up: for the first memory_warmup_steps optimizer steps the recurrent state is
+    # reset to Z_{-1} at every window, so Z_t must come from the evidence E_t and not from
+    # counting steps since the episode began; afterwards it is carried (truncated BPTT). Not in the paper.
+    memory_warmup_steps: int = 0
+    # Gaussian noise of this std added to the normalised previous actions a_{t-1} of every training
+    # frame (data.py), so that Z_t cannot key on the exact arm poses of the training episodes. Not in the paper.
+    action_noise_std: float = 0.0
     checkpoint_every: int = 100
     log_every: int = 10
     image_key: str = ""  # camera feature; "" = the dataset's first camera
@@ -106,6 +113,10 @@ class TrainConfig:
             raise ValueError(f"speed_range = {list(self.speed_range)}: need 0 < low ({low}) <= high ({high})")
         if self.speed_segment_steps < 0:
             raise ValueError(f"speed_segment_steps = {self.speed_segment_steps} must be >= 0 (0 = one speed per visit)")
+        if not self.action_noise_std >= 0.0:  # NaN fails too
+            raise ValueError(f"action_noise_std = {self.action_noise_std} must be >= 0")
+        if not 0 <= self.memory_warmup_steps <= self.steps:
+            raise ValueError(f"memory_warmup_steps = {self.memory_warmup_steps} must be in [0, steps = {self.steps}]")
         if self.warmup_steps >= self.steps:
             raise ValueError(f"warmup_steps = {self.warmup_steps} must be below steps = {self.steps}")
 
@@ -116,7 +127,11 @@ def load_config(path: Path | None) -> tuple[SSDTPEConfig, TrainConfig]:
 
     if path is None:  # the CPU default, as configs/progress_cpu.toml
         return SSDTPEConfig.cpu_preset(), TrainConfig(
-            steps=1200, lr=1e-3, checkpoint_every=200, speed_range=(0.5, 2.0), speed_segment_steps=16
+            steps=1200,
+            lr=1e-3,
+            checkpoint_every=200,
+            speed_range=(0.5, 2.0),
+            speed_segment_steps=16,
         )
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
@@ -383,7 +398,16 @@ def training_stream(episodes: list[EpisodeData], train_cfg: TrainConfig, rows: r
         rows=rows,
         speed_range=train_cfg.speed_range,
         speed_segment_steps=train_cfg.speed_segment_steps,
+        action_noise_std=train_cfg.action_noise_std,
     )
+
+
+def window_start_state(encoder: SSDTPE, state: ProgressState, step: int, train_cfg: TrainConfig) -> ProgressState:
+    """The state training step ``step`` starts from: ``state``, carried from the previous window,
+    or Z_{-1} for every row while ``step < train_cfg.memory_warmup_steps``."""
+    if step < train_cfg.memory_warmup_steps:
+        return encoder.initial_state(state.z.shape[0], state.z.device)
+    return state
 
 
 def _prepare_run(run: Path, resume: bool, config: dict[str, Any], train_cfg: TrainConfig) -> Path | None:
@@ -470,6 +494,7 @@ def _train(
     with (run / "log.jsonl").open("a") if main else nullcontext() as log:
         for step in bar:
             win = stream.at(step)
+            state = window_start_state(raw.encoder, state, step, train_cfg)
             parts, state = window_losses(model, model_cfg, win, text, state, dev, train_cfg.precision)
             opt.zero_grad(set_to_none=True)
             (parts["total"] * scale).backward()

@@ -131,3 +131,28 @@ def test_speed_changes_inside_a_visit_every_segment() -> None:
 def test_bad_speed_range(speed_range: tuple[float, float]) -> None:
     with pytest.raises(ValueError, match="speed_range"):
         WindowStream(EPISODES, 1, 8, seed=0, speed_range=speed_range)
+
+
+def test_action_noise_perturbs_only_the_previous_actions() -> None:
+    kwargs = {"speed_range": (0.5, 2.0), "speed_segment_steps": 4}
+    clean = WindowStream(EPISODES, 3, 8, seed=2, **kwargs)
+    noisy = WindowStream(EPISODES, 3, 8, seed=2, action_noise_std=0.5, **kwargs)
+    shard = WindowStream(EPISODES, 3, 8, seed=2, action_noise_std=0.5, rows=range(1, 3), **kwargs)
+    diffs = []
+    for step in range(40):
+        a, b = clean.at(step), noisy.at(step)
+        for name in ("images", "is_first", "t", "r", "prefix_target", "valid", "episode"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), msg=name)
+        diffs.append(b.prev_action - a.prev_action)
+        torch.testing.assert_close(shard.at(step).prev_action, b.prev_action[1:])  # per row, not per shard
+    d = torch.cat(diffs)
+    assert abs(float(d.std()) - 0.5) < 0.03 and abs(float(d.mean())) < 0.03, (float(d.std()), float(d.mean()))
+    again = WindowStream(EPISODES, 3, 8, seed=2, action_noise_std=0.5, **kwargs)
+    torch.testing.assert_close(again.at(17).prev_action, noisy.at(17).prev_action)
+    other_noise = (
+        WindowStream(EPISODES, 3, 8, seed=3, action_noise_std=0.5, **kwargs).at(0).prev_action
+        - WindowStream(EPISODES, 3, 8, seed=3, **kwargs).at(0).prev_action
+    )
+    assert float((other_noise - d[:3]).abs().max()) > 0.1  # another seed, other noise
+    with pytest.raises(ValueError, match="action_noise_std = -0.1 must be >= 0"):
+        WindowStream(EPISODES, 1, 8, seed=0, action_noise_std=-0.1)

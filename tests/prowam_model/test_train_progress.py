@@ -72,12 +72,54 @@ def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path) -> No
         train_progress(labeled, tmp_path / "full", TINY, TINY_TRAIN)
 
 
+def test_memory_warmup_resets_the_state_of_each_window(labeled: Path, tmp_path: Path) -> None:
+    """The first memory_warmup_steps steps start every window from Z_{-1}; later ones carry the state.
+
+    Checkpoint k holds the weights step k + 1 used and the state that step k carried out; each
+    logged loss is recomputed from it with a fresh and with the carried state.
+    """
+    from prowam_model.checkpoint import load_weights
+    from prowam_model.data import load_episodes
+    from prowam_model.eval_progress import _text_encoder, load_run
+    from prowam_model.train_progress import state_from_tensors, task_text, training_stream, window_losses
+
+    cfg = dataclasses.replace(TINY_TRAIN, checkpoint_every=1, memory_warmup_steps=3)
+    run = tmp_path / "run"
+    train_progress(labeled, run, TINY, cfg)
+    logged = [json.loads(line)["total"] for line in (run / "log.jsonl").read_text().splitlines()]
+    config, model, _ = load_run(run)
+    episodes = [e for e in load_episodes(labeled, None, (32, 32)) if e.episode_index in config["train_episodes"]]
+    text = task_text(_text_encoder(config), episodes, labeled)
+    stream = training_stream(episodes, cfg)
+    fresh_matches, carried_matches = [], []
+    for k in range(1, cfg.steps):
+        ckpt = run / "checkpoints" / f"{k:06d}"
+        load_weights(model, ckpt)
+        fresh = model.encoder.initial_state(cfg.batch_size)
+        carried = state_from_tensors(fresh, load_file(ckpt / "training_state" / "extra.safetensors"))
+        with torch.no_grad():
+            losses = [
+                float(window_losses(model, model.encoder.cfg, stream.at(k), text, s, torch.device("cpu"))[0]["total"])
+                for s in (fresh, carried)
+            ]
+        fresh_matches.append(abs(losses[0] - logged[k]) < 1e-5)
+        carried_matches.append(abs(losses[1] - logged[k]) < 1e-5)
+    assert fresh_matches[:2] == [True, True] and carried_matches[:2] == [False, False], (fresh_matches, carried_matches)
+    assert carried_matches[2:] == [True, True, True] and not all(fresh_matches[2:]), (fresh_matches, carried_matches)
+
+
 def loss_on_training_windows(run: Path, dataset: Path, checkpoint: str) -> float:
     """Mean total loss of a checkpoint over the run's own training windows (all steps, state carried)."""
     from prowam_data.tomlconfig import dataclass_from
     from prowam_model.data import load_episodes
     from prowam_model.eval_progress import _text_encoder, load_run
-    from prowam_model.train_progress import TrainConfig, task_text, training_stream, window_losses
+    from prowam_model.train_progress import (
+        TrainConfig,
+        task_text,
+        training_stream,
+        window_losses,
+        window_start_state,
+    )
 
     config, model, _ = load_run(run, run / "checkpoints" / checkpoint)
     cfg = model.encoder.cfg
@@ -91,6 +133,7 @@ def loss_on_training_windows(run: Path, dataset: Path, checkpoint: str) -> float
     totals = []
     with torch.no_grad():
         for step in range(train_cfg.steps):
+            state = window_start_state(model.encoder, state, step, train_cfg)
             parts, state = window_losses(model, cfg, stream.at(step), text, state, torch.device("cpu"))
             totals.append(float(parts["total"]))
     return sum(totals) / len(totals)
@@ -137,6 +180,11 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
         ),
         ("[train]\nspeed_range = [0.5]\n", "speed_range"),
         ("[train]\nspeed_segment_steps = -2\n", "speed_segment_steps = -2 must be >= 0"),
+        (
+            "[train]\nsteps = 5\nmemory_warmup_steps = 6\n",
+            "memory_warmup_steps = 6 must be in \\[0, steps = 5\\]",
+        ),
+        ("[train]\naction_noise_std = -0.5\n", "action_noise_std = -0.5 must be >= 0"),
     ],
 )
 def test_bad_config_one_line(
