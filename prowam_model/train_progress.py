@@ -127,11 +127,7 @@ def load_config(path: Path | None) -> tuple[SSDTPEConfig, TrainConfig]:
 
     if path is None:  # the CPU default, as configs/progress_cpu.toml
         return SSDTPEConfig.cpu_preset(), TrainConfig(
-            steps=1200,
-            lr=1e-3,
-            checkpoint_every=200,
-            speed_range=(0.5, 2.0),
-            speed_segment_steps=16,
+            steps=1200, lr=1e-3, checkpoint_every=200, speed_range=(0.5, 2.0), speed_segment_steps=16
         )
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8"))

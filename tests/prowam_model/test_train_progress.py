@@ -14,8 +14,9 @@ import torch
 from safetensors.torch import load_file
 
 from prowam_cli.main import main
+from prowam_model.data import WindowStream
 from prowam_model.ss_dtpe import SSDTPEConfig
-from prowam_model.train_progress import TrainConfig, train_progress
+from prowam_model.train_progress import ProgressModel, TaskText, TrainConfig, train_progress
 
 TINY = SSDTPEConfig.cpu_preset(
     hidden=16, heads=2, ffn_mult=2, progress_tokens=2, mamba_state=4, obs_channels=8, image_size=(32, 32), temp_dim=8
@@ -55,12 +56,17 @@ def weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(run / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
 
 
-def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path) -> None:
-    full = train_progress(labeled, tmp_path / "full", TINY, TINY_TRAIN)
+@pytest.mark.parametrize(
+    "train_cfg",
+    [TINY_TRAIN, dataclasses.replace(TINY_TRAIN, memory_warmup_steps=4, action_noise_std=0.2)],
+    ids=["default", "warmup_noise"],
+)  # the second stops inside the memory warm-up and resumes across its end
+def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path, train_cfg: TrainConfig) -> None:
+    full = train_progress(labeled, tmp_path / "full", TINY, train_cfg)
     assert full.steps == 6
-    part = train_progress(labeled, tmp_path / "part", TINY, TINY_TRAIN, stop_after=3)
+    part = train_progress(labeled, tmp_path / "part", TINY, train_cfg, stop_after=3)
     assert part.steps == 3 and (tmp_path / "part" / "checkpoints" / "000003").is_dir()
-    resumed = train_progress(labeled, tmp_path / "part", TINY, TINY_TRAIN, resume=True)
+    resumed = train_progress(labeled, tmp_path / "part", TINY, train_cfg, resume=True)
     assert resumed.steps == 6
     a, b = weights(tmp_path / "full"), weights(tmp_path / "part")
     assert a.keys() == b.keys()
@@ -69,7 +75,26 @@ def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path) -> No
     split = json.loads((tmp_path / "full" / "split.json").read_text())
     assert split["val"] and not set(split["val"]) & set(split["train"])
     with pytest.raises(FileExistsError, match="not empty; pass --resume"):
-        train_progress(labeled, tmp_path / "full", TINY, TINY_TRAIN)
+        train_progress(labeled, tmp_path / "full", TINY, train_cfg)
+
+
+def training_inputs(
+    run: Path, dataset: Path, checkpoint: Path | None = None
+) -> tuple[ProgressModel, TrainConfig, WindowStream, TaskText]:
+    """A run's model (at ``checkpoint``, default the last), its TrainConfig, training windows and task text."""
+    from prowam_data.tomlconfig import dataclass_from
+    from prowam_model.data import load_episodes
+    from prowam_model.eval_progress import _text_encoder, load_run
+    from prowam_model.train_progress import task_text, training_stream
+
+    config, model, _ = load_run(run, checkpoint)
+    episodes = [
+        e
+        for e in load_episodes(dataset, None, tuple(model.encoder.cfg.image_size))
+        if e.episode_index in config["train_episodes"]
+    ]
+    train_cfg = dataclass_from(TrainConfig, config["train"], "train", run / "config.json", ValueError)
+    return model, train_cfg, training_stream(episodes, train_cfg), task_text(_text_encoder(config), episodes, dataset)
 
 
 def test_memory_warmup_resets_the_state_of_each_window(labeled: Path, tmp_path: Path) -> None:
@@ -79,18 +104,13 @@ def test_memory_warmup_resets_the_state_of_each_window(labeled: Path, tmp_path: 
     logged loss is recomputed from it with a fresh and with the carried state.
     """
     from prowam_model.checkpoint import load_weights
-    from prowam_model.data import load_episodes
-    from prowam_model.eval_progress import _text_encoder, load_run
-    from prowam_model.train_progress import state_from_tensors, task_text, training_stream, window_losses
+    from prowam_model.train_progress import state_from_tensors, window_losses
 
     cfg = dataclasses.replace(TINY_TRAIN, checkpoint_every=1, memory_warmup_steps=3)
     run = tmp_path / "run"
     train_progress(labeled, run, TINY, cfg)
     logged = [json.loads(line)["total"] for line in (run / "log.jsonl").read_text().splitlines()]
-    config, model, _ = load_run(run)
-    episodes = [e for e in load_episodes(labeled, None, (32, 32)) if e.episode_index in config["train_episodes"]]
-    text = task_text(_text_encoder(config), episodes, labeled)
-    stream = training_stream(episodes, cfg)
+    model, _, stream, text = training_inputs(run, labeled)
     fresh_matches, carried_matches = [], []
     for k in range(1, cfg.steps):
         ckpt = run / "checkpoints" / f"{k:06d}"
@@ -110,25 +130,10 @@ def test_memory_warmup_resets_the_state_of_each_window(labeled: Path, tmp_path: 
 
 def loss_on_training_windows(run: Path, dataset: Path, checkpoint: str) -> float:
     """Mean total loss of a checkpoint over the run's own training windows (all steps, state carried)."""
-    from prowam_data.tomlconfig import dataclass_from
-    from prowam_model.data import load_episodes
-    from prowam_model.eval_progress import _text_encoder, load_run
-    from prowam_model.train_progress import (
-        TrainConfig,
-        task_text,
-        training_stream,
-        window_losses,
-        window_start_state,
-    )
+    from prowam_model.train_progress import window_losses, window_start_state
 
-    config, model, _ = load_run(run, run / "checkpoints" / checkpoint)
+    model, train_cfg, stream, text = training_inputs(run, dataset, run / "checkpoints" / checkpoint)
     cfg = model.encoder.cfg
-    episodes = [
-        e for e in load_episodes(dataset, None, tuple(cfg.image_size)) if e.episode_index in config["train_episodes"]
-    ]
-    text = task_text(_text_encoder(config), episodes, dataset)
-    train_cfg = dataclass_from(TrainConfig, config["train"], "train", run / "config.json", ValueError)
-    stream = training_stream(episodes, train_cfg)
     state = model.encoder.initial_state(train_cfg.batch_size)
     totals = []
     with torch.no_grad():
