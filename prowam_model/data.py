@@ -208,16 +208,16 @@ class WindowStream:
         action_noise_std: float = 0.0,
     ) -> None:
         lo, hi = speed_range
-        if not action_noise_std >= 0.0:
-            raise ValueError(f"action_noise_std = {action_noise_std} must be >= 0")
-        self.action_noise_std = float(action_noise_std)
         if not 0.0 < lo <= hi:
             raise ValueError(f"speed_range = {speed_range} must satisfy 0 < low <= high")
         if speed_segment_steps < 0:
             raise ValueError(f"speed_segment_steps = {speed_segment_steps} must be >= 0 (0 = one speed per visit)")
+        if not action_noise_std >= 0.0:  # NaN fails too
+            raise ValueError(f"action_noise_std = {action_noise_std} must be >= 0")
         self.episodes = episodes
         self.speed_range = (float(lo), float(hi))
         self.speed_segment_steps = speed_segment_steps
+        self.action_noise_std = float(action_noise_std)
         self.batch = batch  # B, the global number of rows
         self.window = window
         self.seed = seed
