@@ -72,8 +72,8 @@ def worker(args: argparse.Namespace) -> None:
 
     model_cfg, train_cfg = load_config(None)  # the CPU preset
     train_cfg = dataclasses.replace(
-        train_cfg, steps=args.steps, checkpoint_every=args.steps, log_every=10, precision=args.precision
-    )
+        train_cfg, steps=args.steps, checkpoint_every=args.steps, log_every=10, precision=args.precision, restarts=1
+    )  # one run: the step loop is what is timed, whatever restarts a config sets
     frames_per_step = train_cfg.batch_size * train_cfg.window
     rank = int(os.environ.get("RANK", "0"))
     if args.bare:

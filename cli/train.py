@@ -88,6 +88,9 @@ def run(args: argparse.Namespace) -> int:
     first, last = result.losses[0], result.losses[-1]
     detail = ", ".join(f"{k} {first[k]:.4f} -> {last[k]:.4f}" for k in parts if k in last)
     print(f"trained {result.run}: {result.steps} steps; loss {first['total']:.4f} -> {last['total']:.4f} ({detail})")
+    if result.kept_seed is not None:
+        scores = ", ".join(f"seed {seed} {score:.4f}" for seed, score in sorted(result.restart_scores.items()))
+        print(f"kept restart seed {result.kept_seed} (training objective on the scoring windows: {scores})")
     print(
         f"train episodes {result.train_episodes}, held out {result.val_episodes}; "
         f"checkpoint {result.run / 'checkpoints' / 'last'}"

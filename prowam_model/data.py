@@ -19,6 +19,10 @@ every S steps (piecewise-constant speed, frames round(sum of the speeds so far))
 speed per visit can still be undone by estimating v once from the motion and counting;
 a speed that changes leaves only the evidence (such as the gripper closing) to say
 where in the task the episode is.
+
+``action_offset_std`` adds one N(0, std^2) offset per visit (and action dimension) to
+that visit's normalised a_{t-1}: the motion and the gripper's steps stay, the absolute
+poses of the training episodes no longer say where in the task a visit is.
 """
 
 from __future__ import annotations
@@ -206,6 +210,7 @@ class WindowStream:
         speed_range: tuple[float, float] = (1.0, 1.0),
         speed_segment_steps: int = 0,
         action_noise_std: float = 0.0,
+        action_offset_std: float = 0.0,
     ) -> None:
         lo, hi = speed_range
         if not 0.0 < lo <= hi:
@@ -214,10 +219,13 @@ class WindowStream:
             raise ValueError(f"speed_segment_steps = {speed_segment_steps} must be >= 0 (0 = one speed per visit)")
         if not action_noise_std >= 0.0:  # NaN fails too
             raise ValueError(f"action_noise_std = {action_noise_std} must be >= 0")
+        if not action_offset_std >= 0.0:
+            raise ValueError(f"action_offset_std = {action_offset_std} must be >= 0")
         self.episodes = episodes
         self.speed_range = (float(lo), float(hi))
         self.speed_segment_steps = speed_segment_steps
         self.action_noise_std = float(action_noise_std)
+        self.action_offset_std = float(action_offset_std)
         self.batch = batch  # B, the global number of rows
         self.window = window
         self.seed = seed
@@ -225,17 +233,20 @@ class WindowStream:
         if self.rows and not (0 <= self.rows[0] and self.rows[-1] < batch):
             raise ValueError(f"rows {self.rows} must lie in range({batch})")
         self.mean_length = float(np.mean([e.length for e in episodes]))
-        # per global row: the sequence of (episode position, frames of the visit, start step) windows,
-        # extended lazily; the frames are the visit's recorded frame indices (time-warped or not)
-        self._plans: dict[int, list[tuple[int, np.ndarray, int]]] = {b: [] for b in self.rows}
+        # per global row: the sequence of (episode position, frames of the visit, start step, action offset)
+        # windows, extended lazily; the frames are the visit's recorded frame indices (time-warped or not)
+        self._plans: dict[int, list[tuple[int, np.ndarray, int, np.ndarray | None]]] = {b: [] for b in self.rows}
         self._cycles = dict.fromkeys(self.rows, 0)
 
     def _extend(self, row: int) -> None:
         rng = np.random.default_rng([self.seed, row, self._cycles[row]])
+        # offsets from their own generator, so that the schedule without them is unchanged
+        offset_rng = np.random.default_rng([self.seed, row, self._cycles[row], 2])
         self._cycles[row] += 1
         order = rng.permutation(len(self.episodes)).tolist()
         lo, hi = self.speed_range
         seg = self.speed_segment_steps
+        action_dim = self.episodes[0].prev_action.shape[1]
         for e in order:
             length = self.episodes[e].length
             # drawn only when augmenting, so that the schedule without it is unchanged
@@ -246,7 +257,10 @@ class WindowStream:
             else:
                 speed = float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) if hi > lo else lo
                 frames = visit_frames(length, speed)
-            self._plans[row].extend((e, frames, s) for s in range(0, len(frames), self.window))
+            offset = None
+            if self.action_offset_std > 0.0:
+                offset = (offset_rng.standard_normal(action_dim) * self.action_offset_std).astype(np.float32)
+            self._plans[row].extend((e, frames, s, offset) for s in range(0, len(frames), self.window))
 
     def at(self, step: int) -> Window:
         """The windows of training step ``step`` (0-based), one per row of ``rows``."""
@@ -262,7 +276,7 @@ class WindowStream:
                 win.prev_action[i] += torch.from_numpy(noise.astype(np.float32)) * self.action_noise_std
         return win
 
-    def _collate(self, rows: list[tuple[int, np.ndarray, int]]) -> Window:
+    def _collate(self, rows: list[tuple[int, np.ndarray, int, np.ndarray | None]]) -> Window:
         w = self.window
         first = self.episodes[0]
         b = len(rows)
@@ -276,12 +290,14 @@ class WindowStream:
         valid = torch.zeros(b, w, dtype=torch.bool)
         episode = torch.zeros(b, dtype=torch.long)
         tasks = []
-        for i, (e, frames, s) in enumerate(rows):
+        for i, (e, frames, s, offset) in enumerate(rows):
             ep = self.episodes[e]
             n = min(w, len(frames) - s)
             idx = torch.from_numpy(frames[s : s + n])  # recorded frames of steps s .. s + n - 1
             images[i, :n] = ep.images[idx]
             prev[i, :n] = ep.prev_action[idx]
+            if offset is not None:
+                prev[i, :n] += torch.from_numpy(offset)
             t[i, :n] = torch.arange(s, s + n)  # steps of the visit (= frames without time warp)
             t[i, n:] = s + n - 1
             r[i, :n] = ep.progress_time[idx]

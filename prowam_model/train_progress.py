@@ -6,6 +6,13 @@ detached, from one window of a batch row to the next), periodic checkpoints and
 ``--resume``. The run directory holds ``config.json`` (everything needed to rebuild
 the model), ``split.json`` (held-out episodes), ``log.jsonl`` and ``checkpoints/``.
 
+With ``restarts = N > 1`` (not in the paper) the run trains N candidates, with seeds
+seed, seed + 1, ... and the held-out episodes of the first, in ``RUN/restarts/seedS/``;
+each is scored by the training objective of its final weights on the first
+``restart_score_windows`` windows of the seed-``seed`` training stream (training
+episodes only, the same windows for every candidate), and the lowest score is kept:
+its files are copied to ``RUN/`` and ``RUN/restarts.json`` records every score.
+
 Several processes (CPU or GPUs) train one run through torch.distributed::
 
     torchrun --standalone --nproc_per_node 2 -m prowam_cli train DS --stage progress --out RUN
@@ -59,6 +66,9 @@ PRESETS = ("cpu", "paper")
 PRECISIONS = ("fp32", "bf16", "fp64")
 
 
+_AT_LEAST_ONE = ("steps", "batch_size", "window", "restarts", "restart_score_windows", "checkpoint_every", "log_every")
+
+
 class TrainConfigError(ValueError):
     """A training config that cannot be used; the message names the file and the key."""
 
@@ -90,6 +100,16 @@ class TrainConfig:
     # Gaussian noise of this std added to the normalised previous actions a_{t-1} of every training
     # frame (data.py), so that Z_t cannot key on the exact arm poses of the training episodes. Not in the paper.
     action_noise_std: float = 0.0
+    # One Gaussian offset of this std per episode visit (and action dimension) added to that visit's
+    # normalised a_{t-1} (data.py): motion and gripper steps stay, absolute poses stop saying where in
+    # the task a visit is. Not in the paper.
+    action_offset_std: float = 0.0
+    # Restarts: train this many candidates (seeds seed, seed + 1, ..., the split of the first) and keep
+    # the one whose final weights give the lowest training objective on the first restart_score_windows
+    # windows of the seed-`seed` training stream; 1 = one run. Not in the paper: on the CPU sample the
+    # seed decides whether a run reads the gripper command (README, "What stage 1 learns").
+    restarts: int = 1
+    restart_score_windows: int = 100
     checkpoint_every: int = 100
     log_every: int = 10
     image_key: str = ""  # camera feature; "" = the dataset's first camera
@@ -99,7 +119,7 @@ class TrainConfig:
     compile: bool = False  # torch.compile the model
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "window", "checkpoint_every", "log_every"):
+        for name in _AT_LEAST_ONE:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
         if self.precision not in PRECISIONS:
@@ -115,6 +135,8 @@ class TrainConfig:
             raise ValueError(f"speed_segment_steps = {self.speed_segment_steps} must be >= 0 (0 = one speed per visit)")
         if not self.action_noise_std >= 0.0:  # NaN fails too
             raise ValueError(f"action_noise_std = {self.action_noise_std} must be >= 0")
+        if not self.action_offset_std >= 0.0:
+            raise ValueError(f"action_offset_std = {self.action_offset_std} must be >= 0")
         if not 0 <= self.memory_warmup_steps <= self.steps:
             raise ValueError(f"memory_warmup_steps = {self.memory_warmup_steps} must be in [0, steps = {self.steps}]")
         if self.warmup_steps >= self.steps:
@@ -359,6 +381,9 @@ class TrainResult:
     train_episodes: list[int]
     val_episodes: list[int]
     loop_s: float = 0.0  # wall time of the step loop (checkpoints included, setup not): bench/bench_train.py
+    score: float | None = None  # the restart score of the final weights (when asked for)
+    restart_scores: dict[int, float] = dataclasses.field(default_factory=dict)  # seed -> score, restarts > 1
+    kept_seed: int | None = None  # the candidate kept, restarts > 1
 
 
 def train_progress(
@@ -381,7 +406,82 @@ def train_progress(
     run = Path(run)
     with dist.distributed_run(device), ExitStack() as stack:
         dist.run_on_main(stack.enter_context, exclusive_lock(run))  # one trainer per run directory
-        return _train(dataset, run, model_cfg, train_cfg, dist.device_for(device), resume, progress, stop_after)
+        dev = dist.device_for(device)
+        if train_cfg.restarts == 1:
+            return _train(dataset, run, model_cfg, train_cfg, dev, resume, progress, stop_after)
+        return _train_restarts(dataset, run, model_cfg, train_cfg, dev, resume, progress, stop_after)
+
+
+RESTARTS_DIR = "restarts"
+
+
+def _train_restarts(
+    dataset: Path,
+    run: Path,
+    model_cfg: SSDTPEConfig,
+    train_cfg: TrainConfig,
+    dev: torch.device,
+    resume: bool,
+    progress: bool,
+    stop_after: int | None,
+) -> TrainResult:
+    """``train_cfg.restarts`` candidates in ``run/restarts/``, then the best one copied to ``run``.
+
+    ``stop_after`` counts the steps of all candidates in order (a kill during the second
+    candidate is ``stop_after`` between ``steps`` and ``2 * steps``).
+    """
+    if not resume and dist.run_on_main(lambda: run.exists() and any(run.iterdir())):
+        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
+    results: list[TrainResult] = []
+    val_episodes = train_cfg.val_episodes
+    for i in range(train_cfg.restarts):
+        budget = None if stop_after is None else max(0, stop_after - i * train_cfg.steps)
+        if budget == 0 and i > 0:
+            break
+        cand_cfg = dataclasses.replace(train_cfg, seed=train_cfg.seed + i, restarts=1, val_episodes=val_episodes)
+        cand_run = run / RESTARTS_DIR / f"seed{cand_cfg.seed}"
+        logger.info("restart %d of %d: seed %d in %s", i + 1, train_cfg.restarts, cand_cfg.seed, cand_run)
+        result = _train(
+            dataset, cand_run, model_cfg, cand_cfg, dev, resume, progress, budget, score_seed=train_cfg.seed
+        )
+        results.append(result)
+        val_episodes = tuple(result.val_episodes)  # every candidate holds out the first one's episodes
+    if len(results) < train_cfg.restarts or results[-1].steps < train_cfg.steps:  # stopped early
+        return dataclasses.replace(results[-1], run=run, steps=sum(r.steps for r in results))
+    scores = {train_cfg.seed + i: float(r.score) for i, r in enumerate(results) if r.score is not None}
+    kept = min(scores, key=lambda seed: (scores[seed], seed))
+    dist.on_main(_keep_restart, run, results[kept - train_cfg.seed].run, scores, kept, train_cfg)
+    dist.barrier()
+    logger.info("kept restart seed %d of %s (restart scores %s)", kept, sorted(scores), scores)
+    best = results[kept - train_cfg.seed]
+    return dataclasses.replace(best, run=run, restart_scores=scores, kept_seed=kept)
+
+
+def _keep_restart(run: Path, chosen: Path, scores: dict[int, float], kept: int, train_cfg: TrainConfig) -> None:
+    """Rank 0: copy the kept candidate's files into ``run`` (replacing an earlier pick) and write restarts.json."""
+    import shutil
+
+    for name in ("config.json", "split.json", "log.jsonl"):
+        shutil.copyfile(chosen / name, run / f"{name}.tmp")
+        (run / f"{name}.tmp").replace(run / name)
+    tmp = run / "checkpoints.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(chosen / "checkpoints", tmp, symlinks=True)  # `last` stays a relative link
+    if (run / "checkpoints").exists():
+        shutil.rmtree(run / "checkpoints")
+    tmp.rename(run / "checkpoints")
+    record = {
+        "restarts": train_cfg.restarts,
+        "score": f"training objective (total loss) of the final weights, mean over the first "
+        f"{train_cfg.restart_score_windows} windows of the seed-{train_cfg.seed} training stream",
+        "candidates": [
+            {"seed": seed, "run": f"{RESTARTS_DIR}/seed{seed}", "score": score}
+            for seed, score in sorted(scores.items())
+        ],
+        "kept_seed": kept,
+    }
+    (run / "restarts.json").write_text(json.dumps(record, indent=2) + "\n")
 
 
 def training_stream(episodes: list[EpisodeData], train_cfg: TrainConfig, rows: range | None = None) -> WindowStream:
@@ -395,6 +495,7 @@ def training_stream(episodes: list[EpisodeData], train_cfg: TrainConfig, rows: r
         speed_range=train_cfg.speed_range,
         speed_segment_steps=train_cfg.speed_segment_steps,
         action_noise_std=train_cfg.action_noise_std,
+        action_offset_std=train_cfg.action_offset_std,
     )
 
 
@@ -426,7 +527,9 @@ def _train(
     resume: bool,
     progress: bool,
     stop_after: int | None,
+    score_seed: int | None = None,
 ) -> TrainResult:
+    """One run; with ``score_seed``, a finished run also gets its restart score (``restart_score``)."""
     from lerobot.utils.random_utils import set_seed
     from tqdm import tqdm
 
@@ -513,8 +616,37 @@ def _train(
             if (step + 1) % train_cfg.checkpoint_every == 0 or step + 1 == train_cfg.steps:
                 extra = _state_for_checkpoint(state)  # a collective: every rank takes part
                 dist.on_main(save_checkpoint, run, step + 1, raw, config, opt, extra, {"lr": sched.get_last_lr()[0]})
+    loop_s = time.perf_counter() - loop_start
+    score = None
+    if score_seed is not None and end == train_cfg.steps:
+        score_stream = training_stream(train_eps, dataclasses.replace(train_cfg, seed=score_seed), rows)
+        windows = train_cfg.restart_score_windows
+        score = restart_score(raw, model_cfg, score_stream, text, windows, dev, train_cfg.precision)
     dist.barrier()  # rank 0's last checkpoint is written before any rank returns
-    return TrainResult(run, end, losses, train_ids, val_ids, time.perf_counter() - loop_start)
+    return TrainResult(run, end, losses, train_ids, val_ids, loop_s, score)
+
+
+@torch.no_grad()
+def restart_score(
+    model: ProgressModel,
+    cfg: SSDTPEConfig,
+    stream: WindowStream,
+    text: TaskText,
+    windows: int,
+    device: torch.device,
+    precision: str = "fp32",
+) -> float:
+    """Mean training objective (total loss) of ``model`` over the first ``windows`` windows of ``stream``,
+    the recurrent state carried from window to window as in training (no gradient, no memory warm-up)."""
+    was_training = model.training
+    model.eval()
+    state = model.encoder.initial_state(len(stream.rows), device)
+    total = 0.0
+    for step in range(windows):
+        parts, state = window_losses(model, cfg, stream.at(step), text, state, device, precision)
+        total += float(parts["total"])
+    model.train(was_training)
+    return total / windows
 
 
 def build_model(run_config: dict[str, Any]) -> ProgressModel:

@@ -156,3 +156,31 @@ def test_action_noise_perturbs_only_the_previous_actions() -> None:
     assert float((other_noise - d[:3]).abs().max()) > 0.1  # another seed, other noise
     with pytest.raises(ValueError, match="action_noise_std = -0.1 must be >= 0"):
         WindowStream(EPISODES, 1, 8, seed=0, action_noise_std=-0.1)
+
+
+def test_action_offset_is_one_constant_per_visit() -> None:
+    """action_offset_std shifts a_{t-1} by one offset per visit: constant over the visit's windows, new at
+    each visit (is_first), nothing else changed, the same on a shard, and other offsets for another seed."""
+    kwargs = {"speed_range": (0.5, 2.0), "speed_segment_steps": 4}
+    clean = WindowStream(EPISODES, 3, 8, seed=2, **kwargs)
+    shifted = WindowStream(EPISODES, 3, 8, seed=2, action_offset_std=0.5, **kwargs)
+    shard = WindowStream(EPISODES, 3, 8, seed=2, action_offset_std=0.5, rows=range(1, 3), **kwargs)
+    visits: list[torch.Tensor] = []  # row 0's offset of each visit
+    for step in range(60):
+        a, b = clean.at(step), shifted.at(step)
+        for name in ("images", "is_first", "t", "r", "prefix_target", "valid", "episode"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), msg=name)
+        torch.testing.assert_close(shard.at(step).prev_action, b.prev_action[1:])  # per row, not per shard
+        d = (b.prev_action - a.prev_action)[0][a.valid[0]]  # (frames, A)
+        torch.testing.assert_close(d, d[:1].expand_as(d))  # one offset over the window
+        if a.is_first[0, 0]:
+            visits.append(d[0])
+        else:
+            torch.testing.assert_close(d[0], visits[-1])  # and over the visit
+    assert len(visits) >= 8 and all(not torch.allclose(x, y) for x, y in zip(visits[:-1], visits[1:], strict=True))
+    v = torch.stack(visits)
+    assert 0.3 < float(v.std()) < 0.7, float(v.std())
+    other = WindowStream(EPISODES, 3, 8, seed=3, action_offset_std=0.5, **kwargs).at(0).prev_action
+    assert float((other - WindowStream(EPISODES, 3, 8, seed=3, **kwargs).at(0).prev_action - v[0]).abs().max()) > 0.1
+    with pytest.raises(ValueError, match="action_offset_std = -0.1 must be >= 0"):
+        WindowStream(EPISODES, 1, 8, seed=0, action_offset_std=-0.1)

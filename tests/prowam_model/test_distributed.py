@@ -134,6 +134,24 @@ def test_two_processes_equal_one_process(labeled: Path, tmp_path: Path) -> None:
             assert b[key] == pytest.approx(a[key], rel=1e-9, abs=1e-12), (a["step"], key)
 
 
+def test_restarts_under_two_processes_equal_one_process(labeled: Path, tmp_path: Path) -> None:
+    """restarts = 2 under torchrun: the same candidates, scores (the scoring windows' global losses) and pick."""
+    cfg_path = tmp_path / "restarts.toml"
+    cfg_path.write_text(TINY_TOML + "restarts = 2\nrestart_score_windows = 3\n")
+    args = ["train", str(labeled), "--stage", "progress", "--config", str(cfg_path), "--steps", "4"]
+    assert main([*args, "--out", str(tmp_path / "single")]) == 0
+    res = torchrun(2, *args, "--out", str(tmp_path / "ddp"))
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.count("kept restart seed") == 1  # rank 0 alone reports
+    single, ddp = (json.loads((tmp_path / r / "restarts.json").read_text()) for r in ("single", "ddp"))
+    assert single["kept_seed"] == ddp["kept_seed"] and len(single["candidates"]) == 2
+    for a, b in zip(single["candidates"], ddp["candidates"], strict=True):
+        assert a["seed"] == b["seed"] and b["score"] == pytest.approx(a["score"], rel=1e-9)
+    expected, got = checkpoint_tensors(tmp_path / "single"), checkpoint_tensors(tmp_path / "ddp")
+    for k in expected:
+        torch.testing.assert_close(got[k], expected[k], rtol=0, atol=1e-9, msg=k)
+
+
 def _share_mean(count: int):  # noqa: ANN202
     """A rank's share of a global masked mean (what global_masked_mean differentiates), for a global count."""
     return lambda values, keep: torch.where(keep, values, torch.zeros_like(values)).sum() / max(count, 1)

@@ -58,8 +58,8 @@ def weights(run: Path) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize(
     "train_cfg",
-    [TINY_TRAIN, dataclasses.replace(TINY_TRAIN, memory_warmup_steps=4, action_noise_std=0.2)],
-    ids=["default", "warmup_noise"],
+    [TINY_TRAIN, dataclasses.replace(TINY_TRAIN, memory_warmup_steps=4, action_noise_std=0.2, action_offset_std=0.3)],
+    ids=["default", "warmup_noise_offset"],
 )  # the second stops inside the memory warm-up and resumes across its end
 def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path, train_cfg: TrainConfig) -> None:
     full = train_progress(labeled, tmp_path / "full", TINY, train_cfg)
@@ -76,6 +76,57 @@ def test_resume_reaches_the_same_parameters(labeled: Path, tmp_path: Path, train
     assert split["val"] and not set(split["val"]) & set(split["train"])
     with pytest.raises(FileExistsError, match="not empty; pass --resume"):
         train_progress(labeled, tmp_path / "full", TINY, train_cfg)
+
+
+def test_restarts_keep_the_candidate_with_the_lowest_score(labeled: Path, tmp_path: Path) -> None:
+    """restarts = 2 trains seeds 0 and 1 on one split, scores both on the seed-0 windows, keeps the lower."""
+    from prowam_model.train_progress import restart_score
+
+    cfg = dataclasses.replace(TINY_TRAIN, restarts=2, restart_score_windows=3)
+    run = tmp_path / "run"
+    res = train_progress(labeled, run, TINY, cfg)
+    record = json.loads((run / "restarts.json").read_text())
+    scores = {c["seed"]: c["score"] for c in record["candidates"]}
+    assert sorted(scores) == [0, 1] and scores[0] != scores[1]
+    kept = min(scores, key=scores.__getitem__)
+    assert record["kept_seed"] == res.kept_seed == kept and res.restart_scores == scores
+    splits = [json.loads((run / "restarts" / f"seed{s}" / "split.json").read_text()) for s in (0, 1)]
+    assert splits[0]["val"] == splits[1]["val"] == res.val_episodes
+    # the run directory is the kept candidate: weights, config (its seed) and log
+    cand = run / "restarts" / f"seed{kept}"
+    a, b = weights(run), weights(cand)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((run / "config.json").read_text())["train"]["seed"] == kept
+    assert (run / "log.jsonl").read_text() == (cand / "log.jsonl").read_text()
+    assert (run / "checkpoints" / "last").is_symlink()
+    # candidate 0 is the plain seed-0 run
+    single = train_progress(labeled, tmp_path / "single", TINY, TINY_TRAIN)
+    c, d = weights(run / "restarts" / "seed0"), weights(tmp_path / "single")
+    assert all(torch.equal(c[k], d[k]) for k in c) and single.val_episodes == res.val_episodes
+    # each score is the candidate's training objective on the first 3 windows of seed 0's stream
+    _, _, stream0, text = training_inputs(run / "restarts" / "seed0", labeled)
+    for seed, score in scores.items():
+        model, _, _, _ = training_inputs(run / "restarts" / f"seed{seed}", labeled)
+        again = restart_score(model, model.encoder.cfg, stream0, text, 3, torch.device("cpu"))
+        assert again == pytest.approx(score, rel=1e-6), seed
+
+
+def test_restarts_resume_inside_the_second_candidate(labeled: Path, tmp_path: Path) -> None:
+    cfg = dataclasses.replace(TINY_TRAIN, restarts=2, restart_score_windows=3)
+    full = train_progress(labeled, tmp_path / "full", TINY, cfg)
+    part = train_progress(labeled, tmp_path / "part", TINY, cfg, stop_after=cfg.steps + 3)
+    assert part.steps == cfg.steps + 3 and part.kept_seed is None and not (tmp_path / "part" / "restarts.json").exists()
+    assert (tmp_path / "part" / "restarts" / "seed1" / "checkpoints" / "000003").is_dir()
+    with pytest.raises(FileExistsError, match="not empty; pass --resume"):
+        train_progress(labeled, tmp_path / "part", TINY, cfg)
+    resumed = train_progress(labeled, tmp_path / "part", TINY, cfg, resume=True)
+    assert resumed.kept_seed == full.kept_seed
+    a, b = weights(tmp_path / "full"), weights(tmp_path / "part")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    scores = [json.loads((tmp_path / r / "restarts.json").read_text())["candidates"] for r in ("full", "part")]
+    for x, y in zip(*scores, strict=True):
+        assert x["seed"] == y["seed"] and x["score"] == pytest.approx(y["score"], rel=1e-5)
 
 
 def training_inputs(
@@ -190,6 +241,8 @@ def test_cli_train_loss_falls_and_eval(labeled: Path, tmp_path: Path, capsys: py
             "memory_warmup_steps = 6 must be in \\[0, steps = 5\\]",
         ),
         ("[train]\naction_noise_std = -0.5\n", "action_noise_std = -0.5 must be >= 0"),
+        ("[train]\nrestarts = 0\n", "restarts = 0 must be >= 1"),
+        ("[train]\naction_offset_std = nan\n", "action_offset_std = nan must be >= 0"),
     ],
 )
 def test_bad_config_one_line(
