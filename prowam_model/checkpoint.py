@@ -71,6 +71,12 @@ def save_checkpoint(
     return final
 
 
+def refuse_non_empty(run: Path) -> None:
+    """A run started without ``--resume`` must not write into a run directory that holds anything."""
+    if run.exists() and any(run.iterdir()):
+        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
+
+
 def last_checkpoint(run: Path) -> Path | None:
     link = Path(run) / "checkpoints" / "last"
     return link.resolve() if link.exists() else None

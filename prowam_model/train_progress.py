@@ -54,7 +54,13 @@ import torch
 from torch import Tensor, nn
 
 from prowam_model import distributed as dist
-from prowam_model.checkpoint import last_checkpoint, load_training_state, load_weights, save_checkpoint
+from prowam_model.checkpoint import (
+    last_checkpoint,
+    load_training_state,
+    load_weights,
+    refuse_non_empty,
+    save_checkpoint,
+)
 from prowam_model.data import EpisodeData, Window, WindowStream, load_episodes, split_episodes, write_split
 from prowam_model.losses import TempKeys, loss_ord, loss_sem, loss_temp, ss_dtpe_loss
 from prowam_model.ss_dtpe import SSDTPE, ProgressState, SSDTPEConfig
@@ -430,8 +436,8 @@ def _train_restarts(
     ``stop_after`` counts the steps of all candidates in order (a kill during the second
     candidate is ``stop_after`` between ``steps`` and ``2 * steps``).
     """
-    if not resume and dist.run_on_main(lambda: run.exists() and any(run.iterdir())):
-        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
+    if not resume:
+        dist.run_on_main(refuse_non_empty, run)
     results: list[TrainResult] = []
     val_episodes = train_cfg.val_episodes
     for i in range(train_cfg.restarts):
@@ -448,12 +454,13 @@ def _train_restarts(
         val_episodes = tuple(result.val_episodes)  # every candidate holds out the first one's episodes
     if len(results) < train_cfg.restarts or results[-1].steps < train_cfg.steps:  # stopped early
         return dataclasses.replace(results[-1], run=run, steps=sum(r.steps for r in results))
-    scores = {train_cfg.seed + i: float(r.score) for i, r in enumerate(results) if r.score is not None}
+    # every candidate finished, so each has a score (the filter narrows the Optional)
+    scores = {train_cfg.seed + i: r.score for i, r in enumerate(results) if r.score is not None}
     kept = min(scores, key=lambda seed: (scores[seed], seed))
-    dist.on_main(_keep_restart, run, results[kept - train_cfg.seed].run, scores, kept, train_cfg)
+    best = results[kept - train_cfg.seed]
+    dist.on_main(_keep_restart, run, best.run, scores, kept, train_cfg)
     dist.barrier()
     logger.info("kept restart seed %d of %s (restart scores %s)", kept, sorted(scores), scores)
-    best = results[kept - train_cfg.seed]
     return dataclasses.replace(best, run=run, restart_scores=scores, kept_seed=kept)
 
 
@@ -509,9 +516,9 @@ def window_start_state(encoder: SSDTPE, state: ProgressState, step: int, train_c
 
 def _prepare_run(run: Path, resume: bool, config: dict[str, Any], train_cfg: TrainConfig) -> Path | None:
     """Rank 0: the checkpoint to resume from, after refusing a non-empty run without ``resume``."""
+    if not resume:
+        refuse_non_empty(run)
     ckpt = last_checkpoint(run) if resume else None
-    if ckpt is None and not resume and run.exists() and any(run.iterdir()):
-        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     write_split(run / "split.json", config["train_episodes"], config["val_episodes"], train_cfg.seed)

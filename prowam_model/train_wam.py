@@ -30,6 +30,7 @@ from prowam_model.checkpoint import (
     load_training_state,
     load_weights,
     open_checkpoint,
+    refuse_non_empty,
     save_checkpoint,
 )
 from prowam_model.data import load_episodes
@@ -314,9 +315,9 @@ def _train(
 
 def _prepare_run(run: Path, resume: bool, config: dict[str, Any]) -> Path | None:
     """Rank 0: the checkpoint to resume from, after refusing a non-empty run without ``resume``."""
+    if not resume:
+        refuse_non_empty(run)
     ckpt = last_checkpoint(run) if resume else None
-    if ckpt is None and not resume and run.exists() and any(run.iterdir()):
-        raise FileExistsError(f"{run}: run directory is not empty; pass --resume to continue it")
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     return ckpt
