@@ -31,6 +31,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -191,6 +192,15 @@ class Window:
     tasks: list[str]  # (B,)
 
 
+class _PlannedWindow(NamedTuple):
+    """One window of a row's schedule: which episode, the visit's recorded frames, where it starts."""
+
+    episode: int  # position in WindowStream.episodes
+    frames: np.ndarray  # the visit's recorded frame indices (time-warped or not)
+    start: int  # step of the visit this window starts at
+    action_offset: np.ndarray | None  # the visit's offset on a_{t-1} (action_offset_std), or None
+
+
 class WindowStream:
     """B rows, each cycling through its own shuffled order of the episodes, W frames at a time.
 
@@ -233,9 +243,7 @@ class WindowStream:
         if self.rows and not (0 <= self.rows[0] and self.rows[-1] < batch):
             raise ValueError(f"rows {self.rows} must lie in range({batch})")
         self.mean_length = float(np.mean([e.length for e in episodes]))
-        # per global row: the sequence of (episode position, frames of the visit, start step, action offset)
-        # windows, extended lazily; the frames are the visit's recorded frame indices (time-warped or not)
-        self._plans: dict[int, list[tuple[int, np.ndarray, int, np.ndarray | None]]] = {b: [] for b in self.rows}
+        self._plans: dict[int, list[_PlannedWindow]] = {b: [] for b in self.rows}  # per global row, extended lazily
         self._cycles = dict.fromkeys(self.rows, 0)
 
     def _extend(self, row: int) -> None:
@@ -260,7 +268,7 @@ class WindowStream:
             offset = None
             if self.action_offset_std > 0.0:
                 offset = (offset_rng.standard_normal(action_dim) * self.action_offset_std).astype(np.float32)
-            self._plans[row].extend((e, frames, s, offset) for s in range(0, len(frames), self.window))
+            self._plans[row].extend(_PlannedWindow(e, frames, s, offset) for s in range(0, len(frames), self.window))
 
     def at(self, step: int) -> Window:
         """The windows of training step ``step`` (0-based), one per row of ``rows``."""
@@ -276,7 +284,7 @@ class WindowStream:
                 win.prev_action[i] += torch.from_numpy(noise.astype(np.float32)) * self.action_noise_std
         return win
 
-    def _collate(self, rows: list[tuple[int, np.ndarray, int, np.ndarray | None]]) -> Window:
+    def _collate(self, rows: list[_PlannedWindow]) -> Window:
         w = self.window
         first = self.episodes[0]
         b = len(rows)
