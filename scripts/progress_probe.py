@@ -7,8 +7,10 @@ logistic-regression probe on Z_t (mean over the progress tokens) of the training
 episodes to the generator's ground-truth stage (approach, grasp, transport, place,
 retreat) and reports its accuracy on the held-out episodes, next to the same probe on
 time: t / mean training length (online) and r_t = t / (T - 1) (needs the episode's
-length). Every probe is reported at C = 1 and at the L2 strength picked by
-leave-one-training-episode-out cross-validation (held-out episodes never pick it).
+length), and, for reference, on hand-made causal features of a_{t-1} (``input_features``:
+the gripper latch and the motion; nothing learned). Every probe is reported at C = 1 and
+at the L2 strength picked by leave-one-training-episode-out cross-validation (held-out
+episodes never pick it).
 Per held-out episode it also prints how far Z_t moves when the last action dimension (the
 sample's gripper command) is held at its first value, next to Z_t's spread over the episode:
 whether a run reads the gripper decides its probe (README, "What stage 1 learns").
@@ -98,11 +100,37 @@ VARIANTS = {  # label -> (run folder, config change); every other setting is the
     "Z_t of time-only": ("time_only", {"inputs": "time_only"}),
 }
 TIME_FEATURES = ("time t / mean train length", "normalised time r_t = t/(T-1)")
+INPUT_FEATURES = "a_{t-1} + latch + motion + t/mean"  # input_features(): a reference, nothing learned
+BASELINES = (*TIME_FEATURES, INPUT_FEATURES)
 
 
 def folds_of(episodes: list[int], k: int) -> list[list[int]]:
     """``k`` held-out sets covering every episode once (consecutive indices, sizes differ by at most 1)."""
     return [[int(e) for e in part] for part in np.array_split(sorted(episodes), k)]
+
+
+def input_features(prev_action: np.ndarray, mean_length: float) -> np.ndarray:
+    """Hand-made causal features of the non-image inputs, (T, A) -> (T, 3A + 3): how far a linear
+    reader of a_{t-1} gets without learning anything.
+
+    ``prev_action`` is the episode's normalised a_{t-1} (row 0, the start token's row, is
+    replaced by row 1); its last dimension is the sample's gripper command, closed where it
+    is below the dataset mean (0). Per frame t: a_{t-1}; t / mean_length; whether the gripper
+    has been closed at some frame <= t, and whether it has opened again since; and the motion
+    a_{t-1} - a_{t-2} and a_{t-1} - a_{t-4} (0 where the frame is missing). Row t reads
+    rows <= t only.
+    """
+    a = np.array(prev_action, dtype=np.float64)  # (T, A)
+    if len(a) > 1:
+        a[0] = a[1]
+    closed = a[:, -1] < 0.0
+    closed_before = np.maximum.accumulate(closed)
+    reopened = np.maximum.accumulate(closed_before & ~closed)
+    motion = [np.zeros_like(a) for _ in (1, 3)]
+    for m, lag in zip(motion, (1, 3), strict=True):
+        m[lag:] = a[lag:] - a[:-lag]
+    t = np.arange(len(a), dtype=np.float64)[:, None] / mean_length
+    return np.hstack([a, t, closed_before[:, None], reopened[:, None], *motion])
 
 
 def hold_last_action(ep: EpisodeData) -> EpisodeData:
@@ -150,11 +178,13 @@ def run_fold(
         held_shift[label + " spread"] = [float(roll[h.episode_index].z.std(0).mean()) for h in held]
         if label == variants[0]:
             # online time t / mean training length (what the time-only variant sees), and r_t = t / (T - 1),
-            # which needs the episode's length T (unknown online): the stronger, privileged baseline
+            # which needs the episode's length T (unknown online): the stronger, privileged baseline;
+            # and hand-made causal features of a_{t-1} (gripper latch, motion), for reference
             mean_len = float(np.mean([len(stages[e]) for e in train_ids]))
             online = {e: np.arange(len(stages[e]))[:, None] / mean_len for e in stages}
             privileged = {e: np.linspace(0.0, 1.0, len(stages[e]))[:, None] for e in stages}
-            for name, feature in zip(TIME_FEATURES, (online, privileged), strict=True):
+            inputs = {e.episode_index: input_features(e.prev_action.numpy(), mean_len) for e in episodes}
+            for name, feature in zip(BASELINES, (online, privileged, inputs), strict=True):
                 x_tr = np.concatenate([feature[e] for e in train_ids])
                 x_te = np.concatenate([feature[e] for e in val_ids])
                 counts[name] = probe_accuracy(x_tr, y_tr, groups, x_te, y_te)
@@ -232,7 +262,7 @@ def main() -> int:
     frames = sum(r["frames"] for r in results)
     table = {}
     print(f"{'linear probe on':<34} {'C = 1':>7} {'C by CV':>8}   held-out stage accuracy over {frames} frames")
-    for label in (*variants, *TIME_FEATURES):
+    for label in (*variants, *BASELINES):
         fixed, cv = (sum(r["correct"][label][i] for r in results) / frames for i in (0, 1))
         table[label] = {"C=1": fixed, "C_by_cv": cv}
         print(f"{label:<34} {fixed:7.3f} {cv:8.3f}")

@@ -77,3 +77,18 @@ def test_hold_last_action_freezes_only_the_gripper_column(probe: ModuleType) -> 
     held = probe.hold_last_action(ep).prev_action
     assert torch.equal(held[:, :3], prev[:, :3]) and torch.equal(held[:, 3], torch.full((5,), 7.0))
     assert torch.equal(ep.prev_action, prev)  # the episode itself is unchanged
+
+
+def test_input_features_latch_the_gripper_and_read_only_the_past(probe: ModuleType) -> None:
+    # (T, A) normalised a_{t-1}: joint 0 moves, the gripper (last dim) opens, closes at t = 3, reopens at t = 5
+    prev = np.array([[0.0, 0.0], [1, 1], [2, 1], [4, -1], [7, -1], [7, 1], [7, 1]])
+    f = probe.input_features(prev, mean_length=4.0)
+    assert f.shape == (7, 3 * 2 + 3)
+    a, t, closed_before, reopened, step1, step3 = f[:, :2], f[:, 2], f[:, 3], f[:, 4], f[:, 5:7], f[:, 7:9]
+    assert np.array_equal(a[0], prev[1]) and np.array_equal(a[1:], prev[1:])  # start row replaced by row 1
+    assert np.allclose(t, np.arange(7) / 4.0)
+    assert closed_before.tolist() == [0, 0, 0, 1, 1, 1, 1] and reopened.tolist() == [0, 0, 0, 0, 0, 1, 1]
+    assert step1[:, 0].tolist() == [0, 0, 1, 2, 3, 0, 0] and step3[:, 0].tolist() == [0, 0, 0, 3, 6, 5, 3]
+    future_changed = prev.copy()
+    future_changed[4:] = [[-5.0, 1], [9, -1], [0, -1]]
+    assert np.array_equal(probe.input_features(future_changed, 4.0)[:4], f[:4])  # causal: rows <= t only
