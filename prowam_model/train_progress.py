@@ -42,6 +42,7 @@ import dataclasses
 import json
 import logging
 import math
+import shutil
 import time
 import tomllib
 from collections.abc import Callable
@@ -466,8 +467,6 @@ def _train_restarts(
 
 def _keep_restart(run: Path, chosen: Path, scores: dict[int, float], kept: int, train_cfg: TrainConfig) -> None:
     """Rank 0: copy the kept candidate's files into ``run`` (replacing an earlier pick) and write restarts.json."""
-    import shutil
-
     for name in ("config.json", "split.json", "log.jsonl"):
         shutil.copyfile(chosen / name, run / f"{name}.tmp")
         (run / f"{name}.tmp").replace(run / name)
