@@ -550,7 +550,8 @@ class SSDTPE(nn.Module):
           |               |     |
           +-- Linear -> (+) = P~_t
                           |     |
-          Progress Attention: U = P~_t + Attn(Q=P~_t, K=V=E_t); Z_t = U + FFN(LN(U))
+          Progress Attention: U = P~_t + Attn(Q=P~_t, K=V=E_t); Z_t = FFN(LN(U))
+                          |        (ffn_residual = True: Z_t = U + FFN(LN(U)))
                           |
                        Z_t (B,P,D) --> next step
                           |
