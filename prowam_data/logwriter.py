@@ -18,6 +18,12 @@ from typing import Any
 import numpy as np
 
 FORMATS = ("ros1", "ros2-sqlite3", "ros2-mcap", "mcap", "mcap-json")
+# Optional log compression per format (the writers' own options).
+COMPRESSIONS: dict[str, tuple[str, ...]] = {
+    "ros1": ("bz2", "lz4"),  # compressed chunks
+    "ros2-sqlite3": ("file", "message"),  # zstd, rosbag2's file and message modes
+    "ros2-mcap": ("file", "message"),
+}
 
 
 @dataclass(frozen=True)
@@ -112,34 +118,48 @@ def write_log(
     types: Mapping[str, str],
     messages: Iterable[LogMessage],
     metadata: Mapping[str, str] | None = None,
+    compression: str | None = None,
 ) -> Path:
     """Write ``messages`` (sorted by ``t_ns``) as one log of format ``fmt``; returns its path.
 
     ``types`` maps each topic to its ROS2 type name (``sensor_msgs/msg/JointState``).
     ``fmt``: ros1 (``.bag`` file), ros2-sqlite3 / ros2-mcap (bag directory), mcap
     (ros2msg schemas, CDR) or mcap-json (JSON schemas, JSON messages).
+    ``compression`` (None: uncompressed, MCAP files zstd-chunked as always): ``bz2`` or
+    ``lz4`` chunks for ros1; ``file`` or ``message`` (zstd, rosbag2's two modes) for ros2.
     """
     from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown log format {fmt!r}; expected one of {FORMATS}")
+    allowed = COMPRESSIONS.get(fmt, ())
+    if compression is not None and compression not in allowed:
+        raise ValueError(f"compression {compression!r} is not available for {fmt!r}; expected one of {allowed}")
     if fmt == "ros1":
         from rosbags.rosbag1 import Writer as Ros1Writer
 
         ts1 = get_typestore(Stores.ROS1_NOETIC)
-        with Ros1Writer(path) as w1:
+        bag1 = Ros1Writer(path)
+        if compression is not None:
+            bag1.set_compression(Ros1Writer.CompressionFormat[compression.upper()])
+        with bag1 as w1:
             conns1 = {t: w1.add_connection(t, ty, typestore=ts1, callerid="/prowam") for t, ty in types.items()}
             for m in messages:
                 obj = to_rosbags(ts1, types[m.topic], m.msg, m.seq, ros1=True)
                 w1.write(conns1[m.topic], m.t_ns, ts1.serialize_ros1(obj, types[m.topic]))
         return path
     if fmt in ("ros2-sqlite3", "ros2-mcap"):
-        from rosbags.rosbag2 import StoragePlugin
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
         from rosbags.rosbag2 import Writer as Ros2Writer
 
         ts2 = get_typestore(Stores.ROS2_HUMBLE)
         plugin = StoragePlugin.SQLITE3 if fmt == "ros2-sqlite3" else StoragePlugin.MCAP
-        with Ros2Writer(path, version=8, storage_plugin=plugin) as w2:
+        bag2 = Ros2Writer(path, version=8, storage_plugin=plugin)
+        if compression is not None:
+            bag2.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+        with bag2 as w2:
             for k, v in (metadata or {}).items():
                 w2.set_custom_data(k, v)
             conns2 = {t: w2.add_connection(t, ty, typestore=ts2) for t, ty in types.items()}
@@ -181,7 +201,7 @@ def write_log(
                 writer.add_message(channels[m.topic], m.t_ns, json.dumps(_jsonable(m.msg)).encode(), m.t_ns, m.seq)
             writer.finish()
         return path
-    raise ValueError(f"unknown log format {fmt!r}; expected one of {FORMATS}")
+    raise AssertionError(fmt)  # unreachable: fmt was checked against FORMATS
 
 
 def _jsonable(value: Any) -> Any:
