@@ -13,7 +13,7 @@ script adds the episode timeline, the ROS messages and the ground truth.
 
 Usage::
 
-    python sample_data/generate.py [--out sample_data] [--episodes 10] [--seed 0]
+    python sample_data/generate.py [--out sample_data] [--episodes 40] [--seed 0]
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ EPOCH_BASE_NS = 1_700_000_000 * 10**9
 EPISODE_SPACING_NS = 3600 * 10**9  # one hour between episode starts
 CAMERA_RATE_HZ = FPS
 INSTRUCTION_PERIOD_NS = 1_000_000_000  # 1 Hz re-publication
-JPEG_QUALITY = 90
+JPEG_QUALITY = 80  # 40 episodes in three formats within issue 2's 25 MB (22.9 MB measured)
 
 TOPICS: list[tuple[str, str]] = [
     ("/joint_states", "sensor_msgs/msg/JointState"),
@@ -95,9 +95,13 @@ TOPICS: list[tuple[str, str]] = [
     ("/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage"),
     ("/instruction", "std_msgs/msg/String"),
 ]
+JOINT_RATE_HZ = 50  # joint topics: issue 2's lowest rate, half the 100 Hz simulation tick
+JOINT_EVERY = 10**9 // JOINT_RATE_HZ // TICK_NS  # ticks between joint messages
+# Log compression, per writer: ROS1 bz2 chunks, rosbag2 zstd file mode (MCAP: zstd chunks)
+COMPRESSION = {"ros1": "bz2", "ros2-sqlite3": "file"}
 TOPIC_RATES_HZ = {
-    "/joint_states": 100,
-    "/joint_command": 100,
+    "/joint_states": JOINT_RATE_HZ,
+    "/joint_command": JOINT_RATE_HZ,
     "/gripper/command": 10,
     "/camera/color/image_raw/compressed": CAMERA_RATE_HZ,
     "/instruction": 1,
@@ -255,9 +259,10 @@ def build_records(
         for i, (topic, _) in enumerate(TOPICS)
     }
     recs: list[LogMessage] = []
-    # Joint states: 100 Hz, velocity from central finite differences
+    # Joint states: every JOINT_EVERY-th 100 Hz tick (50 Hz), velocity from central finite
+    # differences of the 100 Hz trajectory
     vel = np.gradient(ep.q, DT, axis=0)
-    for k in range(ep.n_ticks + 1):
+    for k in range(0, ep.n_ticks + 1, JOINT_EVERY):
         stamp = t0 + k * TICK_NS
         rx = stamp + int(jitter["/joint_states"].integers(0, 2_000_001))
         msg = {
@@ -267,15 +272,15 @@ def build_records(
             "velocity": [float(v) for v in vel[k]],
             "effort": [],
         }
-        recs.append(LogMessage(rx, "/joint_states", msg, k))
-    # Joint command (action): the next IK sample of the 7 arm joints and the commanded
-    # gripper width, 100 Hz
-    for k in range(ep.n_ticks + 1):
+        recs.append(LogMessage(rx, "/joint_states", msg, k // JOINT_EVERY))
+    # Joint command (action), 50 Hz like the joint states: the IK sample one 10 ms tick
+    # ahead for the 7 arm joints, and the commanded gripper width
+    for k in range(0, ep.n_ticks + 1, JOINT_EVERY):
         stamp = t0 + k * TICK_NS
         rx = stamp + int(jitter["/joint_command"].integers(0, 1_000_001))
         width = GRIPPER_CLOSE_CMD if ep.close_tick <= k < ep.open_tick else GRIPPER_OPEN_CMD
         target = [*ep.q[min(k + 1, ep.n_ticks), :7], width]
-        recs.append(LogMessage(rx, "/joint_command", f64_array(target), k))
+        recs.append(LogMessage(rx, "/joint_command", f64_array(target), k // JOINT_EVERY))
     # Gripper command: 10 Hz, commanded width
     close_rx: list[int] = []
     open_rx: list[int] = []
@@ -314,8 +319,15 @@ def write_episode(out: Path, ep: Episode, recs: list[LogMessage]) -> None:
     """Write the same messages as ROS1 bag, ROS2 sqlite3 bag and MCAP (ros2msg, CDR)."""
     types = dict(TOPICS)
     meta = {"episode": f"{ep.index:03d}"}
-    write_log(out / "ros1" / f"{ep.name}.bag", "ros1", types, recs)
-    write_log(out / "ros2_sqlite3" / ep.name, "ros2-sqlite3", types, recs, metadata=meta)
+    write_log(out / "ros1" / f"{ep.name}.bag", "ros1", types, recs, compression=COMPRESSION["ros1"])
+    write_log(
+        out / "ros2_sqlite3" / ep.name,
+        "ros2-sqlite3",
+        types,
+        recs,
+        metadata=meta,
+        compression=COMPRESSION["ros2-sqlite3"],
+    )
     write_log(out / "mcap" / f"{ep.name}.mcap", "mcap", types, recs, metadata=meta)
 
 
@@ -397,7 +409,7 @@ def clean_outputs(out: Path) -> None:
 
 def generate(
     out: Path | str,
-    episodes: int = 10,
+    episodes: int = 40,
     seed: int = 0,
     duration_scale: float = 1.0,
     verbose: bool = False,
@@ -446,7 +458,7 @@ def generate(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--duration-scale",

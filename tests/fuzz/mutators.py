@@ -56,32 +56,75 @@ class SeedLog:
         """The files whose bytes are mutated: the log itself, or a rosbag2 dir's storage files."""
         if self.fmt != "ros2":
             return [self.path]
-        return sorted(p for p in self.path.iterdir() if p.suffix in (".db3", ".mcap"))
+        return sorted(p for p in self.path.iterdir() if p.suffix in (".db3", ".mcap", ".zstd"))
 
     @property
     def storage(self) -> str:
-        """ "ros1", "mcap" or "sqlite3" / "mcap" for rosbag2 dirs."""
+        """ "ros1", "mcap" or, for rosbag2 dirs, "sqlite3" / "mcap" / "zstd" (file-compressed storage)."""
         if self.fmt != "ros2":
             return self.fmt
-        return "sqlite3" if self.storage_files[0].suffix == ".db3" else "mcap"
+        return {".db3": "sqlite3", ".mcap": "mcap"}.get(self.storage_files[0].suffix, "zstd")
 
 
 def sample_seeds(dst: Path) -> list[SeedLog]:
-    """Two episodes of each sample format, copied under ``dst``."""
+    """Two episodes of each sample format, copied under ``dst``.
+
+    The sample's ROS1 bags (bz2 chunks) and rosbag2 dirs (zstd file mode) are compressed, so
+    the first episode of each is mutated as committed and the second is rewritten
+    uncompressed first (``sample-*-raw``): record-aware mutators then reach the ROS1
+    message records inside chunks, and ``sqlite_tables`` the .db3.
+    """
     seeds = []
     for fmt, sub, names in (
         ("ros1", "ros1", ("episode_000.bag", "episode_003.bag")),
         ("mcap", "mcap", ("episode_000.mcap", "episode_003.mcap")),
         ("ros2", "ros2_sqlite3", ("episode_000", "episode_001")),
     ):
-        for name in names:
-            src, out = SAMPLE / sub / name, dst / f"sample-{sub}-{name}"
-            if src.is_dir():
+        for i, name in enumerate(names):
+            src = SAMPLE / sub / name
+            raw = i == 1 and fmt != "mcap"
+            out = dst / f"sample-{sub}-{name}{'-raw' if raw else ''}"
+            if raw:
+                uncompressed_copy(src, out)
+            elif src.is_dir():
                 shutil.copytree(src, out)
             else:
                 shutil.copyfile(src, out)
-            seeds.append(SeedLog(f"sample/{sub}/{name}", fmt, out))
+            seeds.append(SeedLog(f"sample/{sub}/{name}{' (uncompressed)' if raw else ''}", fmt, out))
     return seeds
+
+
+def uncompressed_copy(src: Path, dst: Path) -> None:
+    """A compressed ROS1 bag or zstd file-mode rosbag2 dir ``src`` written uncompressed to ``dst``."""
+    if src.is_file():  # ROS1: the same connections and raw messages, in uncompressed chunks
+        from rosbags.rosbag1 import Reader, Writer
+
+        with Reader(src) as reader, Writer(dst) as writer:
+            conns = {
+                c.id: writer.add_connection(
+                    c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest, callerid=c.ext.callerid
+                )
+                for c in reader.connections
+            }
+            for conn, t_ns, data in reader.messages():
+                writer.write(conns[conn.id], t_ns, data)
+        return
+    # rosbag2, as `ros2 bag decompress` leaves it: plain storage files, no compression fields
+    from backports import zstd
+
+    dst.mkdir()
+    meta = yaml.safe_load((src / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    names = []
+    for entry in info["files"]:
+        name = entry["path"].removesuffix(".zstd")
+        (dst / name).write_bytes(zstd.decompress((src / entry["path"]).read_bytes()))
+        entry["path"] = name
+        names.append(name)
+    info["relative_file_paths"] = names
+    info["compression_format"] = ""
+    info["compression_mode"] = ""
+    (dst / "metadata.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
 
 
 def realdata_dir() -> Path | None:

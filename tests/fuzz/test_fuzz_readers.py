@@ -32,7 +32,8 @@ RUN: Counter[str] = Counter()  # cases run per group, for test_total_cases
 def group_of(seed: SeedLog) -> str:
     if seed.fmt == "ros1":
         return "ros1"
-    return "ros2-sqlite3" if seed.fmt == "ros2" and seed.storage == "sqlite3" else "mcap"
+    # the sample's zstd file-mode rosbag2 dirs hold sqlite3 storage
+    return "ros2-sqlite3" if seed.fmt == "ros2" and seed.storage in ("sqlite3", "zstd") else "mcap"
 
 
 def suite_plan(seeds: dict[str, SeedLog]) -> dict[str, list[Case]]:

@@ -24,7 +24,7 @@ def test_generator_imports_the_shared_world(gen: ModuleType) -> None:
 
 def test_draw_episode_reproduces_the_committed_scenes() -> None:
     gt = json.loads((SAMPLE / "ground_truth.json").read_text())
-    assert len(gt["episodes"]) == 10
+    assert len(gt["episodes"]) == 40
     for ep in gt["episodes"]:
         scene, _ = world.draw_episode(gt["seed"], ep["index"])
         assert (scene.cube_color, scene.plate_color) == (ep["cube_color"], ep["plate_color"])

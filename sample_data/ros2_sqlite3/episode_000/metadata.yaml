@@ -1,6 +1,6 @@
 rosbag2_bagfile_information:
-  compression_format: ''
-  compression_mode: ''
+  compression_format: zstd
+  compression_mode: file
   custom_data:
     episode: '000'
   duration:
@@ -8,19 +8,19 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 7500971511
-    message_count: 1699
-    path: episode_000.db3
+    message_count: 949
+    path: episode_000.db3.zstd
     starting_time:
       nanoseconds_since_epoch: 1700000000000221737
-  message_count: 1699
+  message_count: 949
   relative_file_paths:
-  - episode_000.db3
+  - episode_000.db3.zstd
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700000000000221737
   storage_identifier: sqlite3
   topics_with_message_count:
-  - message_count: 751
+  - message_count: 376
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: ''
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 751
+  - message_count: 376
     topic_metadata:
       name: /joint_command
       offered_qos_profiles: ''

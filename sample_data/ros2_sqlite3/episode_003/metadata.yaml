@@ -1,26 +1,26 @@
 rosbag2_bagfile_information:
-  compression_format: ''
-  compression_mode: ''
+  compression_format: zstd
+  compression_mode: file
   custom_data:
     episode: '003'
   duration:
-    nanoseconds: 7700580856
+    nanoseconds: 7701324215
   files:
   - duration:
-      nanoseconds: 7700580856
-    message_count: 1744
-    path: episode_003.db3
+      nanoseconds: 7701324215
+    message_count: 974
+    path: episode_003.db3.zstd
     starting_time:
       nanoseconds_since_epoch: 1700010800000316910
-  message_count: 1744
+  message_count: 974
   relative_file_paths:
-  - episode_003.db3
+  - episode_003.db3.zstd
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700010800000316910
   storage_identifier: sqlite3
   topics_with_message_count:
-  - message_count: 771
+  - message_count: 386
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: ''
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 771
+  - message_count: 386
     topic_metadata:
       name: /joint_command
       offered_qos_profiles: ''

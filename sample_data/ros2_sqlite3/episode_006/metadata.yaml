@@ -1,6 +1,6 @@
 rosbag2_bagfile_information:
-  compression_format: ''
-  compression_mode: ''
+  compression_format: zstd
+  compression_mode: file
   custom_data:
     episode: '006'
   duration:
@@ -8,19 +8,19 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 7430552805
-    message_count: 1677
-    path: episode_006.db3
+    message_count: 937
+    path: episode_006.db3.zstd
     starting_time:
       nanoseconds_since_epoch: 1700021600000110890
-  message_count: 1677
+  message_count: 937
   relative_file_paths:
-  - episode_006.db3
+  - episode_006.db3.zstd
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700021600000110890
   storage_identifier: sqlite3
   topics_with_message_count:
-  - message_count: 741
+  - message_count: 371
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: ''
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 741
+  - message_count: 371
     topic_metadata:
       name: /joint_command
       offered_qos_profiles: ''

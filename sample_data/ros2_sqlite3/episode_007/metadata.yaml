@@ -1,26 +1,26 @@
 rosbag2_bagfile_information:
-  compression_format: ''
-  compression_mode: ''
+  compression_format: zstd
+  compression_mode: file
   custom_data:
     episode: '007'
   duration:
-    nanoseconds: 6700335100
+    nanoseconds: 6700448009
   files:
   - duration:
-      nanoseconds: 6700335100
-    message_count: 1518
-    path: episode_007.db3
+      nanoseconds: 6700448009
+    message_count: 848
+    path: episode_007.db3.zstd
     starting_time:
       nanoseconds_since_epoch: 1700025200000181464
-  message_count: 1518
+  message_count: 848
   relative_file_paths:
-  - episode_007.db3
+  - episode_007.db3.zstd
   ros_distro: rosbags
   starting_time:
     nanoseconds_since_epoch: 1700025200000181464
   storage_identifier: sqlite3
   topics_with_message_count:
-  - message_count: 671
+  - message_count: 336
     topic_metadata:
       name: /joint_states
       offered_qos_profiles: ''
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/JointState
       type_description_hash: 
         RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
-  - message_count: 671
+  - message_count: 336
     topic_metadata:
       name: /joint_command
       offered_qos_profiles: ''

@@ -26,7 +26,7 @@ def test_scaffold_of_sample_bag() -> None:
     assert m.feature("action").topic == "/joint_command"
     assert m.feature("observation.gripper").topic == "/gripper/command"
     assert [f.topic for f in m.features if f.is_image] == ["/camera/color/image_raw/compressed"]
-    for line in ("/joint_states  sensor_msgs/msg/JointState  751 msgs  100.0 Hz",):
+    for line in ("/joint_states  sensor_msgs/msg/JointState  376 msgs  50.0 Hz",):
         assert line in text
 
 
