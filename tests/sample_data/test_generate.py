@@ -240,3 +240,24 @@ def test_committed_ground_truth_matches(tmp_path: Path) -> None:
     for key in ("camera", "robot", "topics", "palette", "seed", "epoch_base_ns"):
         _assert_close(committed[key], fresh[key], key)
     _assert_close(committed["episodes"][0], fresh["episodes"][0], "episodes[0]")
+
+
+def test_committed_sample_within_issue_2_limits() -> None:
+    """At most 25 MB in all and 8 MB a file; the same >= 10 episodes in the three formats;
+    joint topics at >= 50 Hz; the ROS1 and rosbag2 logs compressed (how 40 episodes fit)."""
+    files = [p for p in (REPO / "sample_data").rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) <= 25_000_000
+    assert max(p.stat().st_size for p in files) <= 8_000_000
+    committed = json.loads(COMMITTED_GT.read_text())
+    names = [e["name"] for e in committed["episodes"]]
+    assert len(names) >= 10
+    sample = REPO / "sample_data"
+    assert sorted(p.stem for p in (sample / "ros1").glob("*.bag")) == names
+    assert sorted(p.stem for p in (sample / "mcap").glob("*.mcap")) == names
+    assert sorted(p.name for p in (sample / "ros2_sqlite3").iterdir()) == names
+    for topic in ("/joint_states", "/joint_command"):
+        assert committed["topics"][topic]["rate_hz"] >= 50
+    assert gen.COMPRESSION == {"ros1": "bz2", "ros2-sqlite3": "file"}
+    bag = (sample / "ros1" / f"{names[0]}.bag").read_bytes()
+    assert b"compression=bz2" in bag and b"compression=none" not in bag
+    assert (sample / "ros2_sqlite3" / names[0] / f"{names[0]}.db3.zstd").is_file()
