@@ -15,9 +15,9 @@ Per held-out episode it also prints how far Z_t moves when the last action dimen
 sample's gripper command) is held at its first value, next to Z_t's spread over the episode:
 whether a run reads the gripper decides its probe (README, "What stage 1 learns").
 
-The sample has 10 episodes, so one split holds out only 2 (about 220 frames: one frame
-is 0.5 %). ``--folds 5`` retrains everything on 5 splits that hold out every episode
-once and pools the held-out frames. A few minutes per training here; ``--fold K`` runs
+The sample has 40 episodes, so the config's split holds out 8 (about 860 frames).
+``--folds 5`` retrains everything on 5 splits (32 training episodes each) that hold out
+every episode once and pools the held-out frames (4281). A few minutes per training here; ``--fold K`` runs
 one fold, so folds can train in parallel processes (then run without ``--fold`` to pool).
 
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe
