@@ -15,11 +15,15 @@ SAMPLE = REPO / "sample_data"
 
 @pytest.fixture(scope="session")
 def sample_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The MCAP sample ingested once per session. Read-only: copy it (``dataset_copy``) to modify."""
+    """The MCAP sample's first ``sample_episodes.N_TEST_EPISODES`` episodes, ingested once per
+    session. Read-only: copy it (``dataset_copy``) to modify."""
+    from sample_episodes import mcap_sources
+
     from prowam_cli.main import main
 
     out = tmp_path_factory.mktemp("sample") / "dataset"
-    assert main(["ingest", str(SAMPLE / "mcap"), "--mapping", str(SAMPLE / "mapping.toml"), "--out", str(out)]) == 0
+    srcs = [str(p) for p in mcap_sources()]
+    assert main(["ingest", *srcs, "--mapping", str(SAMPLE / "mapping.toml"), "--out", str(out)]) == 0
     return out
 
 

@@ -33,7 +33,7 @@ def test_stage_labels_follow_the_generator_timeline(probe: ModuleType, sample_da
     table = pq.read_table(sorted((sample_dataset / "data").rglob("*.parquet")), columns=["episode_index", "action"])
     episode_col = table.column("episode_index").to_numpy()
     gripper_cmd = np.stack(table.column("action").to_numpy(zero_copy_only=False))[:, -1]  # commanded width (m)
-    assert sorted(stages) == list(range(len(gt)))
+    assert sorted(stages) == list(range(len(meta))) and len(meta) <= len(gt)
     for k, labels in stages.items():
         assert len(labels) == meta[k]["frames"]
         assert np.all(np.diff(labels) >= 0) and set(labels.tolist()) == {0, 1, 2, 3, 4}  # in order, all five

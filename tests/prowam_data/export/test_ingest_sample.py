@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 from lerobot_helpers import load
+from sample_episodes import GT_EPISODES
 
 from prowam_cli.main import main
 from prowam_data.constants import PROWAM_META_FILE
@@ -21,7 +22,7 @@ from prowam_data.constants import PROWAM_META_FILE
 REPO = Path(__file__).resolve().parents[3]
 SAMPLE = REPO / "sample_data"
 MAPPING = SAMPLE / "mapping.toml"
-GT = json.loads((SAMPLE / "ground_truth.json").read_text())
+GT = {"episodes": GT_EPISODES}  # the episodes the session's sample_dataset holds (tests/conftest.py)
 FPS = 15
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from lerobot_helpers import column, load
+from sample_episodes import GT_EPISODES
 
 from prowam_cli.main import main
 from prowam_data.constants import GATE_FEATURES, PREFIX_FEATURES, PROWAM_META_FILE
@@ -16,7 +17,7 @@ from prowam_data.constants import GATE_FEATURES, PREFIX_FEATURES, PROWAM_META_FI
 REPO = Path(__file__).resolve().parents[3]
 SAMPLE = REPO / "sample_data"
 LABELS = SAMPLE / "labels.toml"
-GT = json.loads((SAMPLE / "ground_truth.json").read_text())
+GT = {"episodes": GT_EPISODES}  # the episodes the session's sample_dataset holds (tests/conftest.py)
 FPS = 15
 D_PRE = 20
 

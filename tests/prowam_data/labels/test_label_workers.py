@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 from lerobot_helpers import load
+from sample_episodes import N_TEST_EPISODES
 
 from prowam_cli.main import main
 from prowam_data.labels.dataset_io import iter_episodes, read_info
 
 REPO = Path(__file__).resolve().parents[3]
 LABELS = REPO / "sample_data" / "labels.toml"
-N_SAMPLE_EPISODES = len(json.loads((REPO / "sample_data" / "ground_truth.json").read_text())["episodes"])
 
 
 def tree_digest(root: Path) -> dict[str, str]:
@@ -41,7 +40,7 @@ def test_workers_2_equal_serial(sample_dataset: Path, tmp_path: Path) -> None:
     assert any(k.startswith("data/") for k in digest)
     assert tree_digest(parallel) == digest  # every parquet file, video and meta file, byte for byte
     plots = tree_digest(tmp_path / "serial" / "plots")
-    assert len(plots) == N_SAMPLE_EPISODES  # one timeline per episode
+    assert len(plots) == N_TEST_EPISODES  # one timeline per episode
     assert tree_digest(tmp_path / "parallel" / "plots") == plots
 
 
@@ -58,7 +57,7 @@ def test_iter_episodes_streams_in_small_batches(sample_dataset: Path) -> None:
     state = np.asarray(table["observation.state"], dtype=np.float64)
     gripper = np.asarray(table["observation.gripper"], dtype=np.float64)
     episode = np.asarray(table["episode_index"])
-    assert len(whole) == N_SAMPLE_EPISODES and sum(e.frames for e in whole) == len(state)
+    assert len(whole) == N_TEST_EPISODES and sum(e.frames for e in whole) == len(state)
     for e in small:
         assert set(e.columns) == {"observation.state", "observation.gripper"}
         np.testing.assert_array_equal(e.columns["observation.state"], state[e.start : e.stop])
