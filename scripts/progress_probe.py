@@ -59,8 +59,13 @@ def stage_labels(
     gt = json.loads(ground_truth.read_text())
     meta = json.loads((dataset / "meta" / "prowam.json").read_text())["ingest"]["episodes"]
     names = ["approach", "grasp", "transport", "place", "retreat"]
+    by_name = {g["name"]: g for g in gt["episodes"]}
     out = {}
-    for k, (ep, gt_ep) in enumerate(zip(meta, gt["episodes"], strict=True)):
+    for k, ep in enumerate(meta):
+        name = Path(ep["source"]).name.split(".")[0]  # episode_000.mcap, .bag or a rosbag2 dir
+        if name not in by_name:
+            raise SystemExit(f"{dataset}: episode {k} ({ep['source']}) has no ground truth in {ground_truth}")
+        gt_ep = by_name[name]
         t_rel = (ep["start_t_ns"] + np.arange(ep["frames"]) * 1e9 / ep["sync"]["fps"] - gt_ep["start_t_ns"]) / 1e9
         labels = np.zeros(ep["frames"], dtype=np.int64)
         for seg in gt_ep["stages"]:
