@@ -130,13 +130,13 @@ def write_log(
     """
     from rosbags.typesys import Stores, get_typestore
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if fmt not in FORMATS:
         raise ValueError(f"unknown log format {fmt!r}; expected one of {FORMATS}")
     allowed = COMPRESSIONS.get(fmt, ())
     if compression is not None and compression not in allowed:
         raise ValueError(f"compression {compression!r} is not available for {fmt!r}; expected one of {allowed}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "ros1":
         from rosbags.rosbag1 import Writer as Ros1Writer
 

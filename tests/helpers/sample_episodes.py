@@ -1,6 +1,6 @@
 """The sample episodes the test suite ingests: the first ``N_TEST_EPISODES`` of the committed
 sample. The quickstart and the stage-1 probe use all 40; ten keep the README's test command
-within its time budget (tests/conftest.py's ``sample_dataset``).
+shorter (tests/conftest.py's ``sample_dataset``).
 
 Imported by tests as ``sample_episodes`` (tests/conftest.py puts this folder on sys.path).
 """
@@ -12,8 +12,8 @@ from pathlib import Path
 
 SAMPLE = Path(__file__).resolve().parents[2] / "sample_data"
 N_TEST_EPISODES = 10
-ALL_GT_EPISODES: list[dict] = json.loads((SAMPLE / "ground_truth.json").read_text())["episodes"]
-GT_EPISODES = ALL_GT_EPISODES[:N_TEST_EPISODES]  # ground truth of the ingested test episodes, in order
+# ground truth of the ingested test episodes, in order
+GT_EPISODES: list[dict] = json.loads((SAMPLE / "ground_truth.json").read_text())["episodes"][:N_TEST_EPISODES]
 
 
 def mcap_sources() -> list[Path]:
