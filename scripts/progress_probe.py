@@ -13,12 +13,14 @@ at the L2 strength picked by leave-one-training-episode-out cross-validation (he
 episodes never pick it).
 Per held-out episode it also prints how far Z_t moves when the last action dimension (the
 sample's gripper command) is held at its first value, next to Z_t's spread over the episode:
-whether a run reads the gripper decides its probe (README, "What stage 1 learns").
+on the earlier 10-episode sample, whether a run read the gripper decided its probe (README,
+"What stage 1 learns"; docs/stage1_probe_history.md).
 
 The sample has 40 episodes, so the config's split holds out 8 (about 860 frames).
 ``--folds 5`` retrains everything on 5 splits (32 training episodes each) that hold out
-every episode once and pools the held-out frames (4281). A few minutes per training here; ``--fold K`` runs
-one fold, so folds can train in parallel processes (then run without ``--fold`` to pool).
+every episode once and pools the held-out frames (4281). About 4 to 5 minutes per training
+here; ``--fold K`` runs one fold, so folds can train in parallel processes (then run
+without ``--fold`` to pool).
 
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe_cv --folds 5
