@@ -315,20 +315,26 @@ def build_records(
     return recs, events
 
 
-def write_episode(out: Path, ep: Episode, recs: list[LogMessage]) -> None:
-    """Write the same messages as ROS1 bag, ROS2 sqlite3 bag and MCAP (ros2msg, CDR)."""
+FORMATS = ("ros1", "ros2_sqlite3", "mcap")  # output sub-folders, one log of every episode in each
+
+
+def write_episode(out: Path, ep: Episode, recs: list[LogMessage], formats: Sequence[str] = FORMATS) -> None:
+    """Write the same messages as ROS1 bag, ROS2 sqlite3 bag and MCAP (ros2msg, CDR), each if in ``formats``."""
     types = dict(TOPICS)
     meta = {"episode": f"{ep.index:03d}"}
-    write_log(out / "ros1" / f"{ep.name}.bag", "ros1", types, recs, compression=COMPRESSION["ros1"])
-    write_log(
-        out / "ros2_sqlite3" / ep.name,
-        "ros2-sqlite3",
-        types,
-        recs,
-        metadata=meta,
-        compression=COMPRESSION["ros2-sqlite3"],
-    )
-    write_log(out / "mcap" / f"{ep.name}.mcap", "mcap", types, recs, metadata=meta)
+    if "ros1" in formats:
+        write_log(out / "ros1" / f"{ep.name}.bag", "ros1", types, recs, compression=COMPRESSION["ros1"])
+    if "ros2_sqlite3" in formats:
+        write_log(
+            out / "ros2_sqlite3" / ep.name,
+            "ros2-sqlite3",
+            types,
+            recs,
+            metadata=meta,
+            compression=COMPRESSION["ros2-sqlite3"],
+        )
+    if "mcap" in formats:
+        write_log(out / "mcap" / f"{ep.name}.mcap", "mcap", types, recs, metadata=meta)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,14 +402,14 @@ def episode_ground_truth(ep: Episode, recs: list[LogMessage], events: dict[str, 
     }
 
 
-def clean_outputs(out: Path) -> None:
-    """Remove previously generated episodes (writers refuse to overwrite)."""
+def clean_outputs(out: Path, formats: Sequence[str] = FORMATS) -> None:
+    """Remove previously generated episodes (writers refuse to overwrite); make the ``formats`` folders."""
     for sub, pattern in (("ros1", "episode_*.bag"), ("mcap", "episode_*.mcap")):
         for p in sorted((out / sub).glob(pattern)):
             p.unlink()
     for p in sorted((out / "ros2_sqlite3").glob("episode_*")):
         shutil.rmtree(p)
-    for sub in ("ros1", "ros2_sqlite3", "mcap"):
+    for sub in formats:
         (out / sub).mkdir(parents=True, exist_ok=True)
 
 
@@ -413,10 +419,14 @@ def generate(
     seed: int = 0,
     duration_scale: float = 1.0,
     verbose: bool = False,
+    formats: Sequence[str] = FORMATS,
 ) -> dict[str, Any]:
-    """Generate all episodes into ``out``; returns the ground-truth dict (also written)."""
+    """Generate all episodes into ``out`` in ``formats``; returns the ground-truth dict (also written)."""
     out = Path(out)
-    clean_outputs(out)
+    unknown = sorted(set(formats) - set(FORMATS))
+    if unknown or not formats:
+        raise ValueError(f"formats must be a non-empty subset of {FORMATS}, got {list(formats)}")
+    clean_outputs(out, formats)
     model, data = load_panda()
     cam = make_camera()
     gt_episodes = []
@@ -425,7 +435,7 @@ def generate(
         ep = plan_episode(model, data, i, seed, duration_scale)
         simulate(model, data, ep)
         recs, events = build_records(model, data, cam, ep, seed)
-        write_episode(out, ep, recs)
+        write_episode(out, ep, recs, formats)
         gt_episodes.append(episode_ground_truth(ep, recs, events))
         if verbose:
             print(f"{ep.name}: {ep.duration_ns * 1e-9:.1f} s, {ep.instruction!r}, FK max error {ep.fk_max_err:.2e} m")
@@ -466,8 +476,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=1.0,
         help="scale the motion segments (tests use < 1 for speed)",
     )
+    parser.add_argument(
+        "--formats",
+        default=",".join(FORMATS),
+        help=f"comma-separated subset of {','.join(FORMATS)} (default: all; a training set needs only mcap)",
+    )
     args = parser.parse_args(argv)
-    generate(args.out, args.episodes, args.seed, args.duration_scale, verbose=True)
+    formats = [f for f in args.formats.split(",") if f]
+    if sorted(set(formats) - set(FORMATS)) or not formats:
+        parser.error(f"--formats must be a non-empty subset of {','.join(FORMATS)}, got {args.formats!r}")
+    generate(args.out, args.episodes, args.seed, args.duration_scale, verbose=True, formats=formats)
     return 0
 
 

@@ -261,3 +261,34 @@ def test_committed_sample_within_issue_2_limits() -> None:
     bag = (sample / "ros1" / f"{names[0]}.bag").read_bytes()
     assert b"compression=bz2" in bag and b"compression=none" not in bag
     assert (sample / "ros2_sqlite3" / names[0] / f"{names[0]}.db3.zstd").is_file()
+
+
+def test_formats_option_writes_only_the_named_logs(tmp_path: Path) -> None:
+    """A training set needs one format: --formats mcap writes the MCAP files (byte-equal to an all-formats run's)
+    and no ROS1 or rosbag2 folder."""
+    assert (
+        gen.main(
+            [
+                "--out",
+                str(tmp_path / "mcap_only"),
+                "--episodes",
+                "1",
+                "--formats",
+                "mcap",
+                "--duration-scale",
+                str(SCALE),
+            ]
+        )
+        == 0
+    )
+    gen.generate(tmp_path / "all", episodes=1, duration_scale=SCALE)
+    assert sorted(p.name for p in (tmp_path / "mcap_only").iterdir()) == ["ground_truth.json", "mcap"]
+    ours = (tmp_path / "mcap_only" / "mcap" / "episode_000.mcap").read_bytes()
+    assert ours == (tmp_path / "all" / "mcap" / "episode_000.mcap").read_bytes()
+    gt_a = json.loads((tmp_path / "mcap_only" / "ground_truth.json").read_text())
+    gt_b = json.loads((tmp_path / "all" / "ground_truth.json").read_text())
+    assert gt_a == gt_b
+    with pytest.raises(ValueError, match="formats must be a non-empty subset"):
+        gen.generate(tmp_path / "bad", episodes=1, formats=["mp4"])
+    with pytest.raises(SystemExit):
+        gen.main(["--out", str(tmp_path / "bad2"), "--episodes", "1", "--formats", "ros3"])
