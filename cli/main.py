@@ -49,6 +49,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.verbose == 0:
         for noisy in ("lerobot", "datasets", "huggingface_hub", "libav"):
             logging.getLogger(noisy).setLevel(logging.ERROR)
+        import av
+
+        av.logging.set_libav_level(av.logging.ERROR)  # libav's own stderr logger, which LeRobot restores
     try:
         return int(args.run(args))
     except KeyboardInterrupt:

@@ -225,8 +225,12 @@ def _run_shards(
 
 
 def _aggregate(work: Path, indices: list[int], repo_id: str) -> Path:
+    import av
     from lerobot.datasets.aggregate import aggregate_datasets
 
+    # LeRobot restores libav's own stderr logger after each video it touches, and the mp4 muxer of the
+    # merge then prints "Starting second pass" per video: that logger prints errors only
+    av.logging.set_libav_level(av.logging.ERROR)
     agg = work / "aggregate.tmp"
     shutil.rmtree(agg, ignore_errors=True)
     roots = [work / "shards" / shard_name(i) for i in indices]
