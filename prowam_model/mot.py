@@ -86,8 +86,20 @@ def timestep_embedding(sigma: Tensor, dim: int) -> Tensor:
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
+def expand_segments(x: Tensor, segments: tuple[int, ...]) -> Tensor:
+    """Per-segment rows (B, K, D) -> per-token rows (B, sum(segments), D): row k repeated segments[k] times."""
+    if len(segments) == 1:
+        return x  # broadcasts over the tokens
+    return torch.cat([x[:, k : k + 1].expand(-1, n, -1) for k, n in enumerate(segments)], dim=1)
+
+
 class Expert(nn.Module):
-    """One expert's weights for one layer: adaLN(sigma) -> QKV | output -> adaLN -> FFN."""
+    """One expert's weights for one layer: adaLN(sigma) -> QKV | output -> adaLN -> FFN.
+
+    The adaLN modulation depends on the token's flow time only, which is one value per segment of
+    tokens (clean context, noisy futures, noisy actions): it is computed once per segment and row,
+    (B, K, 6 D), and broadcast over the segment's tokens.
+    """
 
     def __init__(self, dim: int, ffn_mult: int) -> None:
         super().__init__()
@@ -100,9 +112,11 @@ class Expert(nn.Module):
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
 
-    def pre(self, x: Tensor, t_emb: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
-        """QKV (B, N, 3D) of the modulated input, and the modulation kept for ``post``."""
-        mod = self.modulation(t_emb).chunk(6, dim=-1)  # 6 x (B, N, D)
+    def pre(self, x: Tensor, t_emb: Tensor, segments: tuple[int, ...]) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """QKV (B, N, 3D) of the modulated input, and the modulation kept for ``post``.
+
+        ``t_emb`` (B, K, D) is the flow-time embedding of each of the K token segments (lengths ``segments``)."""
+        mod = tuple(expand_segments(m, segments) for m in self.modulation(t_emb).chunk(6, dim=-1))  # 6 x (B, N, D)
         h = self.norm1(x) * (1 + mod[1]) + mod[0]
         return self.qkv(h), mod
 
@@ -140,10 +154,15 @@ class MoTLayer(nn.Module):
         emb_action: Tensor,
         bias: Tensor,
         return_weights: bool = False,
+        video_segments: tuple[int, ...] | None = None,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``emb_video`` (B, K, D) per video segment (``video_segments``; default one per token),
+        ``emb_action`` (B, 1, D) for all action tokens or (B, Na, D) per token."""
         b, nv, d = h_video.shape
-        qkv_v, mod_v = self.video.pre(h_video, emb_video)  # (B, Nv, 3D)
-        qkv_a, mod_a = self.action.pre(h_action, emb_action)  # (B, Na, 3D)
+        video_segments = video_segments or (1,) * nv
+        action_segments = (h_action.shape[1],) if emb_action.shape[1] == 1 else (1,) * h_action.shape[1]
+        qkv_v, mod_v = self.video.pre(h_video, emb_video, video_segments)  # (B, Nv, 3D)
+        qkv_a, mod_a = self.action.pre(h_action, emb_action, action_segments)  # (B, Na, 3D)
         qkv = torch.cat([qkv_v, qkv_a], dim=1)  # (B, L, 3D)
         q, k, v = qkv.reshape(b, qkv.shape[1], 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # (B, H, L, dh)
         if return_weights:
@@ -176,14 +195,16 @@ class MoT(nn.Module):
         bias_fn: BiasFn,
         return_weights: bool = False,
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
-        """h_video (B, C + F, D), h_action (B, H_a, D); sigma_video (B, C + F) per token (0 on context),
-        sigma_action (B, H_a) -> final hidden states and (optionally) every layer's attention weights."""
-        emb_v = self.t_mlp_video(timestep_embedding(sigma_video, self.dim))  # (B, C + F, D)
-        emb_a = self.t_mlp_action(timestep_embedding(sigma_action, self.dim))  # (B, H_a, D)
+        """h_video (B, C + F, D), h_action (B, H_a, D); sigma_video (B, 2): the flow time of the context
+        (0) and of the future latents, sigma_action (B,) of the actions -> final hidden states and
+        (optionally) every layer's attention weights."""
+        emb_v = self.t_mlp_video(timestep_embedding(sigma_video, self.dim))  # (B, 2, D): context, futures
+        emb_a = self.t_mlp_action(timestep_embedding(sigma_action[:, None], self.dim))  # (B, 1, D)
+        segments = (layout.context, layout.future)
         all_weights = []
         for i, layer in enumerate(self.layers):
             bias = bias_fn(i, h_video[:, layout.future_cols])  # (B, 1, L, L)
-            h_video, h_action, w = layer(h_video, h_action, emb_v, emb_a, bias, return_weights)
+            h_video, h_action, w = layer(h_video, h_action, emb_v, emb_a, bias, return_weights, segments)
             if w is not None:
                 all_weights.append(w)
         return h_video, h_action, all_weights
