@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from prowam_model.train_wam import ProWAM, load_wam_run, normalizers, prepare
+from prowam_model.train_wam import ProWAM, cache_latents, load_wam_run, normalizers, prepare
 from prowam_model.wam import WAMConfig
 from prowam_model.wam_data import WAMEpisode, collate
 
@@ -205,6 +205,7 @@ def evaluate_wam(
         from prowam_model.data import DataError
 
         raise DataError(f"{dataset}: none of the episodes {wanted} is in the dataset")
+    cache_latents(dataset, data, held, model.wam)
     _, action_norm = normalizers(config)
     traces = [
         trace_episode(model, cfg, ep, text, action_norm.inverse, stride, seed, cfg.mean_episode_length) for ep in held

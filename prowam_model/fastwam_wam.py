@@ -64,6 +64,10 @@ class FastJointWAM(nn.Module):
             raise ValueError(
                 f"backbone 'fastwam' supports wam.progress_source 'ss_dtpe' only, got {cfg.progress_source!r}"
             )
+        if cfg.uses_hpim and cfg.progress_routing != "hpim+context":
+            raise ValueError(
+                f"backbone 'fastwam' supports wam.progress_routing 'hpim+context' only, got {cfg.progress_routing!r}"
+            )
         if cfg.uses_hpim and cfg.hpim.path != "action_future":
             raise ValueError(f"backbone 'fastwam' supports hpim.path 'action_future' only, got {cfg.hpim.path!r}")
         self.cfg = cfg

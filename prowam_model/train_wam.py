@@ -36,7 +36,15 @@ from prowam_model.checkpoint import (
 from prowam_model.data import load_episodes
 from prowam_model.train_progress import ProgressModel, TaskText, TrainResult, build_model, cosine_schedule, task_text
 from prowam_model.wam import JointWAM, WAMConfig
-from prowam_model.wam_data import FrameSampler, Normalizer, WAMDataset, collate, load_wam_dataset
+from prowam_model.wam_data import (
+    FrameSampler,
+    Normalizer,
+    WAMDataset,
+    WAMEpisode,
+    attach_latents,
+    collate,
+    load_wam_dataset,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +69,9 @@ class WAMTrainConfig:
     # Speed (meant for GPUs): "fp32" | "bf16" (autocast of the forward) | "fp64" (exactness checks, slow).
     precision: str = "fp32"
     compile: bool = False  # torch.compile the WAM
+    # Augmentation (not in the paper): N(0, std^2) on the normalised proprioception of every training frame,
+    # so that the policy cannot tell where it is in a demonstration from the exact joint state alone.
+    state_noise_std: float = 0.0
 
     def __post_init__(self) -> None:
         if self.precision not in ("fp32", "bf16", "fp64"):
@@ -68,6 +79,8 @@ class WAMTrainConfig:
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
+        if not self.state_noise_std >= 0.0:
+            raise ValueError(f"state_noise_std = {self.state_noise_std} must be >= 0")
         if self.warmup_steps >= self.steps:
             raise ValueError(f"warmup_steps = {self.warmup_steps} must be below steps = {self.steps}")
 
@@ -77,6 +90,7 @@ def load_wam_config(path: Path | None) -> tuple[WAMConfig, WAMTrainConfig]:
     from prowam_data.tomlconfig import check_keys, dataclass_from
     from prowam_model.flow import FlowConfig
     from prowam_model.hpim import HPIMConfig
+    from prowam_model.latents import AutoencoderConfig
 
     if path is None:  # the CPU default, as configs/wam_cpu.toml
         return WAMConfig(), WAMTrainConfig()
@@ -90,8 +104,10 @@ def load_wam_config(path: Path | None) -> tuple[WAMConfig, WAMTrainConfig]:
     model = dict(table.get("model", {}))
     hpim = dataclass_from(HPIMConfig, model.pop("hpim", {}), "model.hpim", Path(path), WAMTrainConfigError)
     flow = dataclass_from(FlowConfig, model.pop("flow", {}), "model.flow", Path(path), WAMTrainConfigError)
+    ae_table = model.pop("autoencoder", {})
+    ae = dataclass_from(AutoencoderConfig, ae_table, "model.autoencoder", Path(path), WAMTrainConfigError)
     checked = dataclass_from(WAMConfig, model, "model", Path(path), WAMTrainConfigError)
-    model_cfg = dataclasses.replace(checked, hpim=hpim, flow=flow)
+    model_cfg = dataclasses.replace(checked, hpim=hpim, flow=flow, autoencoder=ae)
     train_cfg = dataclass_from(WAMTrainConfig, table.get("train", {}), "train", Path(path), WAMTrainConfigError)
     return model_cfg, train_cfg
 
@@ -201,6 +217,46 @@ def prepare(dataset: Path, p_config: dict[str, Any], progress_model: ProgressMod
     return load_wam_dataset(dataset, episodes, image_key, progress_model, text), text
 
 
+def wam_frames(
+    dataset: Path, episodes: list[WAMEpisode], image_key: str, image_size: tuple[int, int]
+) -> dict[int, torch.Tensor]:
+    """The frames (uint8 (T, 3, H, W)) of ``episodes`` at the WAM's ``image_size``, by episode index."""
+    if tuple(episodes[0].base.images.shape[-2:]) == tuple(image_size):  # the SS-DTPE's own frames
+        return {e.base.episode_index: e.base.images for e in episodes}
+    wanted = {e.base.episode_index for e in episodes}
+    return {
+        e.episode_index: e.images for e in load_episodes(dataset, image_key, image_size) if e.episode_index in wanted
+    }
+
+
+def cache_latents(dataset: Path, data: WAMDataset, episodes: list[WAMEpisode], wam: nn.Module) -> None:
+    """The frozen latents of every frame of ``episodes``, computed once (``WAMEpisode.latents``), when the
+    backbone is the small one (Fast-WAM encodes its pixel frames itself)."""
+    if isinstance(wam, JointWAM):
+        attach_latents(episodes, wam_frames(dataset, episodes, data.image_key, wam.cfg.image_size), wam.latents)
+
+
+def fit_latent_encoder(
+    run: Path, wam: JointWAM, frames: dict[int, torch.Tensor], train_ids: list[int], progress: bool
+) -> None:
+    """latent = "autoencoder": load the run's trained autoencoder (``RUN/autoencoder/``) or train one on the
+    training episodes' frames and save it there; either way it is copied into ``wam.latents``, frozen."""
+    from prowam_model.train_latents import load_autoencoder, save_autoencoder, train_autoencoder
+
+    cfg = wam.cfg
+    if cfg.latent != "autoencoder":
+        return
+    folder = run / "autoencoder"
+    ae = load_autoencoder(folder, cfg.autoencoder, cfg.image_size)
+    if ae is None:
+        x = torch.cat([frames[i] for i in train_ids])  # (N, 3, H, W) training frames only
+        ae, losses = train_autoencoder(x, cfg.autoencoder, cfg.image_size, progress=progress)
+        dist.on_main(save_autoencoder, folder, ae, losses, {"train_episodes": train_ids, "frames": int(x.shape[0])})
+    else:
+        logger.info("%s: reusing the trained autoencoder", folder)
+    wam.latents.load_state_dict(ae.state_dict())
+
+
 def _train(
     dataset: Path,
     run: Path,
@@ -220,7 +276,6 @@ def _train(
     rows = dist.shard_rows(train_cfg.batch_size)  # this rank's block of the global batch
     p_config, progress_model, p_ckpt = load_progress_run(progress_run)
     data, text = prepare(dataset, p_config, progress_model)
-    model_cfg = dataclasses.replace(model_cfg, image_size=progress_model.encoder.cfg.image_size)
     train_ids = [int(i) for i in p_config["train_episodes"]]
     val_ids = [int(i) for i in p_config["val_episodes"]]
     train_eps = [e for e in data.episodes if e.base.episode_index in train_ids]
@@ -239,8 +294,9 @@ def _train(
         progress_tokens=pc.progress_tokens,
     )
     dtype = torch.float64 if train_cfg.precision == "fp64" else torch.float32
-    model = ProWAM(progress_model, wam).to(dev, dtype)
-    opt = torch.optim.AdamW(model.wam.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    model = ProWAM(progress_model, wam)
+    trainable = [p for p in model.wam.parameters() if p.requires_grad]  # not the frozen latent encoder
+    opt = torch.optim.AdamW(trainable, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     config = {
         "stage": "wam",
         "dataset": str(Path(dataset).resolve()),
@@ -261,6 +317,11 @@ def _train(
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(train_cfg))  # type: ignore[arg-type]
     start = 0
     ckpt = dist.run_on_main(_prepare_run, run, resume, config)  # every rank resumes from rank 0's choice
+    frames = wam_frames(dataset, train_eps, data.image_key, model_cfg.image_size)
+    fit_latent_encoder(run, wam, frames, train_ids, progress and main)
+    attach_latents(train_eps, frames, wam.latents)  # frozen: every frame's latents once, on the CPU
+    del frames
+    model.to(dev, dtype)
     if ckpt is not None:
         load_weights(model, ckpt)
         model.freeze_progress()
@@ -287,11 +348,14 @@ def _train(
             gen = torch.Generator(device=dev).manual_seed(train_cfg.seed * 1_000_003 + step)
             noise = model.wam.draw_noise(train_cfg.batch_size, action_dim, dev, gen)  # the global batch's noise
             noise = noise.rows(slice(rows.start, rows.stop)).to(dtype)
+            if train_cfg.state_noise_std > 0.0:  # the global batch's draw, sliced per rank like the flow noise
+                jitter = torch.randn(train_cfg.batch_size, batch.state.shape[1], device=dev, generator=gen)
+                batch.state = batch.state + train_cfg.state_noise_std * jitter[rows.start : rows.stop].to(dtype)
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=train_cfg.precision == "bf16"):
                 out = wam_ddp(batch, noise=noise, masked_mean=dist.global_masked_mean)
             opt.zero_grad(set_to_none=True)
             (out.loss.float() * scale).backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.wam.parameters(), train_cfg.grad_clip)
+            grad_norm = torch.nn.utils.clip_grad_norm_(trainable, train_cfg.grad_clip)
             opt.step()
             sched.step()
             if (step + 1) % train_cfg.log_every == 0 or step == start:

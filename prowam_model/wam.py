@@ -15,7 +15,7 @@ action-query -> future-key logits. Variants (``WAMConfig.variant``):
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -23,11 +23,21 @@ from torch import Tensor, nn
 
 from prowam_model.flow import FlowConfig, MaskedMean, RectifiedFlow, local_masked_mean, squared_error
 from prowam_model.hpim import HPIM, HPIMConfig, modulation_bias
+from prowam_model.keypoints import SpatialSoftmaxKeypoints
+from prowam_model.latents import (
+    LATENTS,
+    AutoencoderConfig,
+    ConvAutoencoder,
+    LatentEncoder,
+    PooledPixelLatents,
+    sincos_2d,
+)
 from prowam_model.mot import Layout, MoT, joint_mask
 
 VARIANTS = ("prowam", "no_hpim", "action_only", "joint")
 PROGRESS_SOURCES = ("ss_dtpe", "stateless", "time_only")
-LATENTS = ("pooled_pixels",)
+SPATIAL_POS = ("sincos", "learned")
+PROGRESS_ROUTINGS = ("hpim", "hpim+context")
 
 
 @dataclass
@@ -42,11 +52,18 @@ class WAMConfig:
     future_frames: int = 2  # future latent frames (paper: 2, i.e. F1:F2 after the Wan VAE)
     frame_stride: int = 8  # dataset frames between latent frames (paper: 4 pixel frames x 4x VAE time stride)
     image_size: tuple[int, int] = (64, 64)  # (H, W) of O_t
-    latent: str = "pooled_pixels"  # frozen future-latent encoder, one of LATENTS
+    latent: str = "autoencoder"  # frozen video-latent encoder, one of LATENTS (paper: the frozen Wan2.2 VAE)
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)  # latent = "autoencoder"
     latent_resolution: int = 16  # pooled_pixels: images are average-pooled to this many pixels per side
     latent_patch: int = 4  # pooled_pixels: patch side on the pooled image -> (res / patch)^2 tokens per frame
+    spatial_pos: str = "sincos"  # position of a latent token in its frame: fixed 2D "sincos" (DiT's) | "learned"
+    keypoints: int = 0  # K spatial-softmax keypoints of O_t's latent cells as extra context tokens (not in the paper)
+    keypoint_width: int = 32  # channels of the keypoint convolution (and features per keypoint)
     variant: str = "prowam"  # one of VARIANTS
     progress_source: str = "ss_dtpe"  # one of PROGRESS_SOURCES ("no SS-DTPE" = stateless; "time-only")
+    # prowam variant: where Z_t reaches the WAM. "hpim" (the paper): only through HPIM's gate and relevance;
+    # "hpim+context": also as progress tokens in the shared context (the earlier default here)
+    progress_routing: str = "hpim+context"
     use_state: bool = True  # a proprioception token in the context (never into the gate)
     lambda_vid: float = 1.0  # weight of L_vid (eq:wam_loss uses 1)
     mean_episode_length: float = 100.0  # training set's mean length in frames ("time_only"; set by the trainer)
@@ -58,26 +75,41 @@ class WAMConfig:
             self.hpim = HPIMConfig.from_dict(self.hpim)
         if isinstance(self.flow, dict):
             self.flow = FlowConfig(**self.flow)
+        if isinstance(self.autoencoder, dict):
+            self.autoencoder = AutoencoderConfig(**self.autoencoder)
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
         for name in ("dim", "heads", "ffn_mult", "layers", "action_horizon", "future_frames", "frame_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"wam.{name} must be >= 1, got {getattr(self, name)}")
+        if self.keypoints < 0 or self.keypoint_width < 1:
+            raise ValueError(
+                f"wam.keypoints must be >= 0 and wam.keypoint_width >= 1, got {self.keypoints}, {self.keypoint_width}"
+            )
         if self.dim % self.heads:
             raise ValueError(f"wam.dim ({self.dim}) must be divisible by wam.heads ({self.heads})")
+        if self.progress_routing not in PROGRESS_ROUTINGS:
+            raise ValueError(f"wam.progress_routing must be one of {PROGRESS_ROUTINGS}, got {self.progress_routing!r}")
+        if self.spatial_pos not in SPATIAL_POS:
+            raise ValueError(f"wam.spatial_pos must be one of {SPATIAL_POS}, got {self.spatial_pos!r}")
+        if self.spatial_pos == "sincos" and self.dim % 4:
+            raise ValueError(f"wam.spatial_pos = 'sincos' needs wam.dim divisible by 4, got {self.dim}")
         for name, allowed in (("variant", VARIANTS), ("progress_source", PROGRESS_SOURCES), ("latent", LATENTS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"wam.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.latent_resolution % self.latent_patch:
-            raise ValueError(
-                f"wam.latent_resolution ({self.latent_resolution}) must be divisible by "
-                f"wam.latent_patch ({self.latent_patch})"
-            )
-        for axis, size in zip("HW", self.image_size, strict=True):
-            if size % self.latent_resolution:
+        if self.latent == "autoencoder":
+            self.autoencoder.cells(self.image_size)  # raises when cells and tokens do not tile the image
+        else:
+            if self.latent_resolution % self.latent_patch:
                 raise ValueError(
-                    f"wam.image_size {axis}={size} must be divisible by "
-                    f"wam.latent_resolution ({self.latent_resolution})"
+                    f"wam.latent_resolution ({self.latent_resolution}) must be divisible by "
+                    f"wam.latent_patch ({self.latent_patch})"
                 )
+            for axis, size in zip("HW", self.image_size, strict=True):
+                if size % self.latent_resolution:
+                    raise ValueError(
+                        f"wam.image_size {axis}={size} must be divisible by "
+                        f"wam.latent_resolution ({self.latent_resolution})"
+                    )
 
     @property
     def uses_progress(self) -> bool:
@@ -86,6 +118,11 @@ class WAMConfig:
     @property
     def uses_hpim(self) -> bool:
         return self.variant == "prowam"
+
+    @property
+    def progress_in_context(self) -> bool:
+        """Progress tokens in the shared context: every progress variant but prowam with routing "hpim"."""
+        return self.uses_progress and not (self.uses_hpim and self.progress_routing == "hpim")
 
     @property
     def action_sees_future(self) -> bool:
@@ -103,41 +140,17 @@ class WAMConfig:
         if unknown:
             raise ValueError(f"unknown WAMConfig keys {unknown}; expected a subset of {sorted(known)}")
         kwargs = dict(data)
+        kwargs.setdefault("spatial_pos", "learned")  # configs saved before the switch existed had learned ones
         if "image_size" in kwargs:
             kwargs["image_size"] = tuple(kwargs["image_size"])
         return cls(**kwargs)
 
 
-class LatentEncoder(Protocol):
-    """A frozen video-latent encoder: frames (B, T, 3, H, W) in [0, 1] -> latents (B, T, S, C)."""
-
-    tokens_per_frame: int
-    channels: int
-
-    def encode(self, frames: Tensor) -> Tensor: ...
-
-
-class PooledPixelLatents:
-    """Parameter-free latents: average-pool to res x res, cut into p x p patches, centre to [-1, 1].
-
-    (B, T, 3, H, W) -> (B, T, (res/p)^2, 3 p^2). Nothing is learned, so nothing can drift or be random.
-    """
-
-    def __init__(self, resolution: int, patch: int) -> None:
-        self.resolution = resolution
-        self.patch = patch
-        self.tokens_per_frame = (resolution // patch) ** 2
-        self.channels = 3 * patch * patch
-
-    def encode(self, frames: Tensor) -> Tensor:
-        b, t, c, h, w = frames.shape
-        x = F.adaptive_avg_pool2d(frames.reshape(b * t, c, h, w), self.resolution)  # (BT, 3, res, res)
-        p, g = self.patch, self.resolution // self.patch
-        x = x.reshape(b * t, c, g, p, g, p).permute(0, 2, 4, 1, 3, 5)  # (BT, g, g, 3, p, p)
-        return (x.reshape(b, t, g * g, c * p * p) - 0.5) * 2.0  # (B, T, S, C)
-
-
 def make_latent_encoder(cfg: WAMConfig) -> LatentEncoder:
+    """The frozen latent encoder of ``cfg.latent`` (an autoencoder is built untrained: the trainer fits or loads it)."""
+    if cfg.latent == "autoencoder":
+        with torch.random.fork_rng(devices=[]):  # weights come from training or a checkpoint, not from this draw
+            return ConvAutoencoder(cfg.autoencoder, cfg.image_size).freeze()
     return PooledPixelLatents(cfg.latent_resolution, cfg.latent_patch)
 
 
@@ -159,11 +172,16 @@ class WAMBatch:
     action_valid: Tensor  # bool (B, H_a)
     gate_target: Tensor  # (B,) y^d
     gate_valid: Tensor  # bool (B,)
+    # (B, 1 + N_f, S, C) frozen latents of O_t and its futures, when precomputed (stage 2 caches them
+    # per episode); None: the WAM encodes ``image`` and ``future_images`` itself
+    latents: Tensor | None = None
 
     def to(self, device: torch.device, dtype: torch.dtype | None = None) -> WAMBatch:
         """On ``device``; floating tensors also cast to ``dtype`` when given."""
 
-        def move(x: Tensor) -> Tensor:
+        def move(x: Tensor | None) -> Tensor | None:
+            if x is None:
+                return None
             return x.to(device, dtype) if dtype is not None and x.is_floating_point() else x.to(device)
 
         return WAMBatch(**{f.name: move(getattr(self, f.name)) for f in fields(self)})
@@ -254,10 +272,20 @@ class JointWAM(nn.Module):
         self.tokens_per_frame = s
         self.latent_in = nn.Linear(c, d)
         self.frame_pos = nn.Parameter(torch.randn(1 + cfg.future_frames, 1, d) * 0.02)  # frame 0 = current
-        self.spatial_pos = nn.Parameter(torch.randn(1, s, d) * 0.02)
+        if cfg.spatial_pos == "sincos":  # fixed, so a cube where no training cube was still gets its position
+            self.register_buffer("spatial_pos", sincos_2d(*self.latents.token_grid, d)[None], persistent=False)
+        else:
+            self.spatial_pos = nn.Parameter(torch.randn(1, s, d) * 0.02)
         self.text_in = nn.Linear(text_dim, d)
         self.state_in = nn.Linear(state_dim, d) if cfg.use_state else None
-        self.progress_in = nn.Linear(progress_dim, d) if cfg.uses_progress else None
+        self.progress_in = nn.Linear(progress_dim, d) if cfg.progress_in_context else None
+        self.keypoint_net = (
+            SpatialSoftmaxKeypoints(self.latents.cell_channels, cfg.keypoints, cfg.keypoint_width)
+            if cfg.keypoints
+            else None
+        )
+        self.keypoint_in = nn.Linear(2 + cfg.keypoint_width, d) if cfg.keypoints else None
+        self.keypoint_id = nn.Parameter(torch.randn(cfg.keypoints, d) * 0.02) if cfg.keypoints else None
         self.action_in = nn.Linear(action_dim, d)
         self.action_pos = nn.Parameter(torch.randn(cfg.action_horizon, d) * 0.02)
         self.mot = MoT(d, cfg.heads, cfg.ffn_mult, cfg.layers)
@@ -278,6 +306,13 @@ class JointWAM(nn.Module):
 
     # -- pieces -------------------------------------------------------------------------------
 
+    def frame_latents(self, batch: WAMBatch) -> Tensor:
+        """Latents (B, 1 + N_f, S, C) of O_t and its futures: the batch's cached ones, else encoded (frozen)."""
+        if batch.latents is not None:
+            return batch.latents
+        with torch.no_grad():
+            return self.latents.encode(torch.cat([batch.image[:, None], batch.future_images], dim=1))
+
     def progress(self, batch: WAMBatch, cur_latents: Tensor) -> tuple[Tensor, Tensor]:
         """(Z_t, Z_{t-1}) from the configured progress source."""
         if self.stateless is not None:
@@ -292,7 +327,13 @@ class JointWAM(nn.Module):
     def layout(self, text_len: int) -> Layout:
         cfg = self.cfg
         s = self.tokens_per_frame
-        context = text_len + (1 if cfg.use_state else 0) + (self.progress_tokens if cfg.uses_progress else 0) + s
+        context = (
+            text_len
+            + (1 if cfg.use_state else 0)
+            + (self.progress_tokens if cfg.progress_in_context else 0)
+            + cfg.keypoints
+            + s
+        )
         return Layout(context=context, current=s, future=cfg.future_frames * s, action=cfg.action_horizon)
 
     def allowed(self, layout: Layout, text_mask: Tensor) -> Tensor:
@@ -308,6 +349,9 @@ class JointWAM(nn.Module):
             parts.append(self.state_in(batch.state)[:, None])  # (B, 1, D)
         if self.progress_in is not None:
             parts.append(self.progress_in(z))  # (B, P, D)
+        if self.keypoint_net is not None and self.keypoint_in is not None:
+            keypoints = self.keypoint_net(self.latents.token_cells(cur_latents))  # (B, K, 2 + W)
+            parts.append(self.keypoint_in(keypoints) + self.keypoint_id)  # (B, K, D)
         parts.append(self.latent_in(cur_latents) + self.frame_pos[0] + self.spatial_pos)  # (B, S, D)
         return torch.cat(parts, dim=1)  # (B, C, D)
 
@@ -337,10 +381,7 @@ class JointWAM(nn.Module):
         fut = self.latent_in(noisy_future).reshape(b, nf, s, -1) + self.frame_pos[1:] + self.spatial_pos
         h_video = torch.cat([context, fut.reshape(b, nf * s, -1)], dim=1)  # (B, C + F, D)
         h_action = self.action_in(noisy_actions) + self.action_pos  # (B, H_a, D)
-        sig_v = torch.cat(
-            [sigma_v.new_zeros(b, layout.context), sigma_v[:, None].expand(b, layout.future)], dim=1
-        )  # (B, C + F) clean context, noisy future
-        sig_a = sigma_a[:, None].expand(b, layout.action)  # (B, H_a)
+        sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future
         hpim, cfg = self.hpim, self.cfg.hpim
 
         def bias_fn(layer: int, h_future: Tensor) -> Tensor:
@@ -355,7 +396,7 @@ class JointWAM(nn.Module):
                 allowed, log_beta, layout.action_rows, layout.future_cols, layout.current_cols, cfg.path, log_eta
             )
 
-        h_video, h_action, weights = self.mot(h_video, h_action, sig_v, sig_a, layout, bias_fn, return_weights)
+        h_video, h_action, weights = self.mot(h_video, h_action, sig_v, sigma_a, layout, bias_fn, return_weights)
         v_vid = self.video_head(h_video[:, layout.future_cols])  # (B, F, C)
         v_act = self.action_head(h_action)  # (B, H_a, A)
         return v_vid, v_act, weights
@@ -386,9 +427,9 @@ class JointWAM(nn.Module):
         several processes passes the global-batch mean).
         """
         b, dev = batch.image.shape[0], batch.image.device
-        cur = self.latents.encode(batch.image[:, None])[:, 0]  # (B, S, C)
-        fut = self.latents.encode(batch.future_images)  # (B, N_f, S, C)
-        fut = fut.reshape(b, -1, fut.shape[-1])  # (B, F, C)
+        frames = self.frame_latents(batch)  # (B, 1 + N_f, S, C)
+        cur = frames[:, 0]  # (B, S, C)
+        fut = frames[:, 1:].reshape(b, -1, frames.shape[-1])  # (B, F, C)
         fut_valid = batch.future_valid[:, :, None].expand(-1, -1, self.tokens_per_frame).reshape(b, -1)  # (B, F)
         z, z_prev = self.progress(batch, cur)
         d, logit = self.gate(batch, cur, z, z_prev)
@@ -418,8 +459,8 @@ class JointWAM(nn.Module):
         ``record``, if given, collects omega of every layer and step (``record["omega"]``).
         """
         b, dev = batch.image.shape[0], batch.image.device
-        cur = self.latents.encode(batch.image[:, None])[:, 0]  # (B, S, C)
-        z, z_prev = self.progress(batch, cur)
+        cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
+        z, z_prev = self.progress(batch, cur)  # cur: (B, S, C)
         d, _ = self.gate(batch, cur, z, z_prev)  # once per frame, shared by every Euler step
         layout = self.layout(batch.text.shape[1])
         allowed = self.allowed(layout, batch.text_mask)

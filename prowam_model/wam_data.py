@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -58,6 +59,7 @@ class WAMEpisode:
     gate_valid: torch.Tensor  # bool (T,)
     z: torch.Tensor  # (T, P, D_p) Z_t of the frozen SS-DTPE
     z_prev: torch.Tensor  # (T, P, D_p) Z_{t-1}; row 0 is Z_{-1}
+    latents: torch.Tensor | None = None  # (T, S, C) the WAM's frozen latents of every frame (attach_latents)
 
     @property
     def length(self) -> int:
@@ -167,15 +169,19 @@ def collate(
     t_norm = torch.zeros(b)
     gate_t = torch.zeros(b)
     gate_v = torch.zeros(b, dtype=torch.bool)
+    cached = all(episodes[e].latents is not None for e, _ in rows)
+    latents = torch.zeros(b, 1 + nf, *first.latents.shape[1:]) if cached and first.latents is not None else None
     tasks = []
     for i, (e, t) in enumerate(rows):
         ep = episodes[e]
         last = ep.length - 1
         image[i] = ep.base.images[t]
+        frames = [t] + [min(t + (k + 1) * cfg.frame_stride, last) for k in range(nf)]
         for k in range(nf):
-            f = t + (k + 1) * cfg.frame_stride
-            future[i, k] = ep.base.images[min(f, last)]
-            future_valid[i, k] = f <= last
+            future[i, k] = ep.base.images[frames[k + 1]]
+            future_valid[i, k] = t + (k + 1) * cfg.frame_stride <= last
+        if latents is not None:
+            latents[i] = ep.latents[frames]  # type: ignore[index]
         steps = torch.arange(t, t + h)
         actions[i] = ep.action[steps.clamp(max=last)]
         action_valid[i] = steps <= last
@@ -203,7 +209,19 @@ def collate(
         action_valid=action_valid,
         gate_target=gate_t,
         gate_valid=gate_v,
+        latents=latents,
     )
+
+
+@torch.no_grad()
+def attach_latents(episodes: list[WAMEpisode], frames: dict[int, torch.Tensor], encoder: Any, batch: int = 128) -> None:
+    """Encode every frame of ``episodes`` once with the frozen ``encoder`` (frames uint8 (T, 3, H, W) by
+    episode index) and keep the latents (T, S, C) in the episodes, so ``collate`` need not encode."""
+    for ep in episodes:
+        x = frames[ep.base.episode_index]
+        ep.latents = torch.cat(
+            [encoder.encode(x[s : s + batch].float()[:, None] / 255.0)[:, 0] for s in range(0, x.shape[0], batch)]
+        )  # (T, S, C)
 
 
 class FrameSampler:

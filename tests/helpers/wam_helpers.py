@@ -17,8 +17,9 @@ TINY_P = SSDTPEConfig.cpu_preset(
     hidden=16, heads=2, ffn_mult=2, progress_tokens=2, mamba_state=4, obs_channels=8, image_size=(32, 32), temp_dim=8
 )
 TINY_W = WAMConfig(
-    dim=16, heads=2, ffn_mult=2, layers=3, action_horizon=4, future_frames=2, frame_stride=2, latent_resolution=8,
-    latent_patch=4, hpim=HPIMConfig(dim=8, heads=2), flow=FlowConfig(infer_steps=2),
+    dim=16, heads=2, ffn_mult=2, layers=3, action_horizon=4, future_frames=2, frame_stride=2, image_size=(32, 32),
+    latent="pooled_pixels", latent_resolution=8, latent_patch=4, hpim=HPIMConfig(dim=8, heads=2),
+    flow=FlowConfig(infer_steps=2),
 )  # fmt: skip
 
 

@@ -1,7 +1,8 @@
 """SIGKILL at random points of ingest and of labeling, then rerun / --resume: the dataset
 always equals the uninterrupted one, and no kill leaves a dataset with missing episodes.
 
-The number of kill points per command is ``PROWAM_KILL_POINTS`` (default 10, so 20 in all).
+The number of kill points per command is ``PROWAM_KILL_POINTS`` (default 4, so 8 in all, to keep the
+README's test command within its budget; ``PROWAM_KILL_POINTS=50`` is the long run).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from prowam_data.export.ingest import work_dir_for
 from prowam_data.logwriter import write_log
 
 REPO = Path(__file__).resolve().parents[2]
-POINTS = int(os.environ.get("PROWAM_KILL_POINTS", "10"))
+POINTS = int(os.environ.get("PROWAM_KILL_POINTS", "4"))
 COLUMNS = ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index")
 
 

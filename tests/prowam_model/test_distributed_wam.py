@@ -32,6 +32,8 @@ layers = 3
 action_horizon = 8
 future_frames = 2
 frame_stride = 8
+image_size = [32, 32]
+latent = "pooled_pixels"
 latent_resolution = 8
 latent_patch = 4
 

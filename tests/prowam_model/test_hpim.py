@@ -115,7 +115,8 @@ def _batch(b: int = 3, text_len: int = 6) -> WAMBatch:
 def _wam(variant: str = "prowam", **hpim: object) -> JointWAM:
     cfg = WAMConfig(
         dim=32, heads=2, layers=4, action_horizon=6, future_frames=2, frame_stride=2, image_size=(32, 32),
-        latent_resolution=8, latent_patch=4, variant=variant, hpim=HPIMConfig(dim=16, heads=2, **hpim),
+        latent="pooled_pixels", latent_resolution=8, latent_patch=4, variant=variant,
+        hpim=HPIMConfig(dim=16, heads=2, **hpim),
     )  # fmt: skip
     torch.manual_seed(4)
     model = JointWAM(cfg, action_dim=3, state_dim=5, text_dim=10, progress_dim=12, progress_tokens=4)

@@ -164,3 +164,52 @@ def test_the_cpu_config_file_is_the_default() -> None:
     from prowam_model.train_wam import load_wam_config
 
     assert load_wam_config(REPO / "configs" / "wam_cpu.toml") == load_wam_config(None)
+
+
+def test_autoencoder_latent_is_fitted_on_training_frames_frozen_saved_and_reused(
+    stage1: tuple[Path, Path], tmp_path: Path
+) -> None:
+    import dataclasses
+
+    from prowam_model.latents import AutoencoderConfig
+    from prowam_model.policy import ProWAMPolicy
+
+    root, progress = stage1
+    ae_cfg = AutoencoderConfig(width=4, latent_channels=2, downsample=4, token_patch=2, steps=5, batch_size=4)
+    cfg = dataclasses.replace(TINY_W, latent="autoencoder", autoencoder=ae_cfg)
+    train = WAMTrainConfig(steps=6, batch_size=4, warmup_steps=0, checkpoint_every=3, log_every=1)
+    run = tmp_path / "ae"
+    train_wam(root, run, progress, cfg, train, stop_after=3)
+    saved = json.loads((run / "autoencoder" / "config.json").read_text())
+    split = json.loads((progress / "split.json").read_text())
+    assert saved["train_episodes"] == split["train"] and saved["image_size"] == [32, 32]
+    ae = load_file(run / "autoencoder" / "model.safetensors")
+    first = load_file(run / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors")
+    mtime = (run / "autoencoder" / "model.safetensors").stat().st_mtime_ns
+    train_wam(root, run, progress, cfg, train, resume=True)
+    assert (run / "autoencoder" / "model.safetensors").stat().st_mtime_ns == mtime  # reused, not retrained
+    last = load_file(run / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
+    for k, v in ae.items():  # frozen: every checkpoint holds the fitted autoencoder unchanged
+        assert torch.equal(first[f"wam.latents.{k}"], v) and torch.equal(last[f"wam.latents.{k}"], v), k
+    assert bool(last["wam.latents.fitted"])
+    assert any(not torch.equal(first[k], last[k]) for k in first if k.startswith("wam.mot."))  # the WAM trained
+    policy = ProWAMPolicy.from_run(run)
+    obs = {"observation.images.front": np.zeros((128, 128, 3), np.uint8), "observation.state": np.zeros(9, np.float32)}
+    assert policy.act(obs, "pick up the red cube and place it on the blue plate").shape == (
+        TINY_W.action_horizon // 2,
+        8,
+    )
+
+
+def test_state_noise_changes_training_and_is_refused_when_negative(stage1: tuple[Path, Path], tmp_path: Path) -> None:
+    root, progress = stage1
+    base = WAMTrainConfig(steps=2, batch_size=4, warmup_steps=0, checkpoint_every=2, log_every=1)
+    import dataclasses
+
+    noisy = dataclasses.replace(base, state_noise_std=0.5)
+    train_wam(root, tmp_path / "a", progress, TINY_W, base)
+    train_wam(root, tmp_path / "b", progress, TINY_W, noisy)
+    loss = [json.loads((tmp_path / r / "log.jsonl").read_text().splitlines()[-1])["act"] for r in "ab"]
+    assert loss[0] != loss[1]
+    with pytest.raises(ValueError, match="state_noise_std = -0.1 must be >= 0"):
+        dataclasses.replace(base, state_noise_std=-0.1)
