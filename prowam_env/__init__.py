@@ -8,7 +8,14 @@ import gymnasium as gym
 from prowam_env.errors import EnvError
 from prowam_env.expert import ScriptedExpert
 from prowam_env.pick_place import ENV_ID, STAGES, PickPlaceConfig, PickPlaceEnv
-from prowam_env.rollout import EpisodeOutcome, Policy, RolloutResult, cumulative_stage_completion, rollout
+from prowam_env.rollout import (
+    EpisodeOutcome,
+    Policy,
+    RolloutResult,
+    cumulative_stage_completion,
+    rollout,
+    wilson_interval,
+)
 
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="prowam_env.pick_place:PickPlaceEnv")
@@ -25,4 +32,5 @@ __all__ = [
     "ScriptedExpert",
     "cumulative_stage_completion",
     "rollout",
+    "wilson_interval",
 ]

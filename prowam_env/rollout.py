@@ -44,6 +44,17 @@ class EpisodeOutcome:
     steps: int  # control steps taken (15 Hz)
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% for the default z)."""
+    if n < 1 or not 0 <= successes <= n:
+        raise EnvError(f"wilson_interval needs 0 <= successes <= n and n >= 1, got {successes} of {n}")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
 def cumulative_stage_completion(stages: Sequence[Sequence[bool]]) -> list[float]:
     """S_k for k = 1..K: the fraction of episodes whose stages 1..k all completed."""
     if not stages:
@@ -74,6 +85,7 @@ class RolloutResult:
         return {
             "episodes": len(self.episodes),
             "success_rate": self.success_rate,
+            "success_ci95": list(wilson_interval(sum(e.success for e in self.episodes), len(self.episodes))),
             "stage_completion": {f"S_{k}": s for k, s in enumerate(self.stage_completion, start=1)},
             "stage_names": list(self.stage_names),
             "mean_steps": float(np.mean([e.steps for e in self.episodes])),

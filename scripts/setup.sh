@@ -33,6 +33,9 @@ fi
 echo "setup: using $py ($("$py" --version 2>&1))"
 "$py" -m venv "$venv"
 "$venv/bin/python" -m pip install --quiet --upgrade pip
-"$venv/bin/python" -m pip install --quiet -c constraints.txt -e ".[dev]"
+# prowam, then its two LeRobot plugins as distributions of their own (LeRobot's scripts import every
+# installed distribution named lerobot_policy_* / lerobot_env_*, so they need no --*.discover_packages_path)
+"$venv/bin/python" -m pip install --quiet -c constraints.txt -e ".[dev]" \
+  -e plugins/lerobot_policy_prowam -e plugins/lerobot_env_prowam
 "$venv/bin/python" -m pip check
 echo "setup: done; activate with 'source $venv/bin/activate' or call $venv/bin/prowam"

@@ -48,12 +48,11 @@ def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
 
 @pytest.fixture(scope="module")
 def lerobot_run(stage1: tuple[Path, Path]) -> Path:
-    """``lerobot-train --policy.type=prowam`` for 2 steps, found through --policy.discover_packages_path."""
+    """``lerobot-train --policy.type=prowam`` for 2 steps: LeRobot finds the installed plugin with no flag."""
     root, progress = stage1
     out = root.parent / "lerobot_run"
     cmd = [
         str(Path(sys.executable).with_name("lerobot-train")),
-        "--policy.discover_packages_path=lerobot_policy_prowam",
         "--policy.type=prowam",
         f"--policy.progress_checkpoint={progress}",
         "--policy.device=cpu",
@@ -149,6 +148,26 @@ def test_lerobot_train_saves_a_checkpoint_that_prowam_eval_and_lerobot_open(
     assert torch.allclose(post(policy.select_action(pre(dict(obs)))), actions[0])  # reset: same memory and noise
 
 
+def test_lerobot_eval_runs_the_prowam_checkpoint_on_the_prowam_env(lerobot_run: Path, tmp_path: Path) -> None:
+    """``lerobot-eval --policy.path=... --env.type=prowam_pickplace``, neither plugin named by a flag."""
+    out = tmp_path / "eval"
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-eval")),
+        f"--policy.path={lerobot_run / 'checkpoints' / 'last' / 'pretrained_model'}",
+        "--policy.device=cpu",
+        "--env.type=prowam_pickplace",
+        "--env.episode_length=12",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={out}",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+    assert overall["n_episodes"] == 1 and np.isfinite(overall["avg_sum_reward"])
+
+
 def test_plugin_batch_and_loss_equal_the_stage2_trainers(stage1: tuple[Path, Path]) -> None:
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -196,8 +215,9 @@ def test_fastwam_backbone_trains_and_acts_through_the_plugin(stage1: tuple[Path,
     from prowam_model.train_wam import load_wam_run
 
     root, progress = stage1
-    wam = WAMConfig(dim=16, heads=2, layers=3, action_horizon=4, future_frames=1, frame_stride=4, latent_resolution=8,
-                    latent_patch=4, hpim=HPIMConfig(dim=8, heads=2))  # fmt: skip
+    wam = WAMConfig(dim=16, heads=2, layers=3, action_horizon=4, future_frames=1, frame_stride=4,
+                    image_size=(32, 32), latent="pooled_pixels", latent_resolution=8, latent_patch=4,
+                    hpim=HPIMConfig(dim=8, heads=2))  # fmt: skip
     fastwam = FastWAMBackboneConfig.tiny(num_layers=3, num_inference_steps=2)
     cfg = ProWAMConfig(progress_checkpoint=str(progress), wam=wam, backbone="fastwam", fastwam=fastwam, device="cpu")
     assert cfg.observation_delta_indices == [0, 1, 2, 3, 4]  # 1 + 4 N_f pixel frames at frame_stride / 4

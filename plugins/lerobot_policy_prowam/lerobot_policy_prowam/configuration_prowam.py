@@ -40,8 +40,10 @@ class ProWAMConfig(PreTrainedConfig):
             (SS-DTPE is still updated at every ``select_action`` call); default H_a / 2.
         inference_seed: seed of the sampling noise after each ``reset()``.
         backbone: "small" (default) or "fastwam".
-        wam: the joint WAM and HPIM (``WAMConfig``); its ``image_size`` and ``mean_episode_length``
-            are set from the SS-DTPE and the dataset when the policy is built.
+        wam: the joint WAM and HPIM (``WAMConfig``); its ``mean_episode_length`` is set from the dataset
+            when the policy is built. With ``wam.latent = "autoencoder"`` the frozen autoencoder is fitted
+            at the first training step on the stage-1 run's training episodes (as ``prowam train --stage
+            wam`` does) and saved with the weights.
         fastwam: the Fast-WAM backbone (``backbone = "fastwam"``); its task fields (action_dim,
             action_horizon, num_video_frames, proprio_dim, progress_dim) are set from ``wam`` and the
             features when the policy is built.

@@ -171,11 +171,9 @@ class ProWAMPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config: ProWAMConfig = config
         progress = self._progress(config)
-        pc = progress.encoder.cfg
         if config.image_key is None:
             stage1_key = config.progress_config.get("image_key")
             config.image_key = stage1_key if stage1_key in config.image_features else config.camera_key
-        config.wam.image_size = tuple(pc.image_size)  # as prowam train --stage wam
         if dataset_meta is not None:  # training (or fine-tuning) on this dataset: Z_t are computed on it
             config.dataset_root = str(Path(dataset_meta.root).resolve())
             if not _LOADING_CHECKPOINT.get():
@@ -282,6 +280,7 @@ class ProWAMPolicy(PreTrainedPolicy):
         p_config = {**self.config.progress_config, "image_key": self.config.image_key}
         logger.info("prowam: running the frozen SS-DTPE over every episode of %s (once)", root)
         data, text = prepare(root, p_config, progress)
+        self._fit_latents(root, data, [int(i) for i in self.config.progress_config["train_episodes"]])
         table = open_dataset(root).hf_dataset.with_format(None)
         ep_col = np.asarray(table["episode_index"])
         index_col = np.asarray(table["index"])
@@ -306,6 +305,25 @@ class ProWAMPolicy(PreTrainedPolicy):
             text=text,
             root=root,
         )
+
+    def _fit_latents(self, root: Path, data: Any, train_ids: list[int]) -> None:
+        """wam.latent = "autoencoder": fit the frozen autoencoder once, on the stage-1 run's training episodes
+        (a checkpoint already holds a fitted one)."""
+        from prowam_model.latents import ConvAutoencoder
+        from prowam_model.train_latents import train_autoencoder
+        from prowam_model.train_wam import wam_frames
+
+        wam = self.model.wam
+        latents = getattr(wam, "latents", None)
+        if not isinstance(latents, ConvAutoencoder) or bool(latents.fitted):
+            return
+        episodes = [e for e in data.episodes if e.base.episode_index in train_ids] or data.episodes
+        frames = wam_frames(root, episodes, data.image_key, wam.cfg.image_size)
+        logger.info("prowam: fitting the autoencoder latent on %d training episodes of %s", len(frames), root)
+        device = latents.latent_mean.device
+        ae, _ = train_autoencoder(torch.cat(list(frames.values())), wam.cfg.autoencoder, wam.cfg.image_size)
+        latents.load_state_dict(ae.state_dict())
+        latents.to(device)
 
     def training_batch(self, batch: dict[str, Any]) -> WAMBatch:
         """The ``WAMBatch`` of a LeRobot batch (what ``wam_data.collate`` builds for ``prowam train``)."""
