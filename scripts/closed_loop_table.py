@@ -1,0 +1,293 @@
+"""ProWAM variants and stock LeRobot policies trained on one dataset and split, evaluated closed loop side by side.
+
+Every row trains on the training episodes of the stage-1 run ``--progress`` (its ``split.json``;
+the held-out episodes stay unseen by every row) for the same number of training samples (steps x
+batch), then rolls out in ``prowam/PickPlace-v0`` on the same seeded scenes (``--seed``,
+``--seed + 1``, ...; the generator's episodes are drawn with their own seed, so none of these
+scenes is a training scene), through the same evaluator (``prowam_env.rollout``; LeRobot
+checkpoints run their saved pre/post-processors as ``lerobot-eval`` does). Rows:
+
+- ``prowam``, ``no_hpim``, ``action_only``: ``prowam train --stage wam`` with ``--wam-config``
+  and the variant switched;
+- ``act``, ``diffusion``: ``lerobot-train --policy.type=act|diffusion`` with
+  ``pretrained_backbone_weights=null`` (nothing is downloaded) and the size flags of ``LEROBOT_ROWS``
+  (reduced only through the policies' own flags, for the CPU; printed in the table).
+
+Each row keeps its results in ``OUT/<row>/``: the run, ``train_time.json`` (wall time of every
+training segment), ``closed_loop.json`` and ``loss.csv``. A rerun skips finished rows, resumes a
+row's training from its last checkpoint and evaluates rows whose training finished, so the table
+survives interruptions. Prints one table (also ``OUT/table.md`` and ``OUT/table.json``) and draws
+the loss curves (``OUT/loss_curves.png``)::
+
+    .venv/bin/python scripts/closed_loop_table.py runs/dev/dataset --progress runs/dev/progress \\
+        --out runs/dev/table --episodes 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+WAM_ROWS = ("prowam", "no_hpim", "action_only")
+# Stock LeRobot policies: their own flags only; sizes reduced for a 2-core CPU where named here.
+LEROBOT_ROWS: dict[str, list[str]] = {
+    "act": [
+        "--policy.type=act",
+        "--policy.dim_model=256",
+        "--policy.dim_feedforward=1024",
+        "--policy.chunk_size=16",
+        "--policy.n_action_steps=8",
+    ],
+    "diffusion": [
+        "--policy.type=diffusion",
+        "--policy.down_dims=[128,256,512]",
+        "--policy.horizon=16",
+        "--policy.n_action_steps=8",
+    ],
+}
+COMMON_LEROBOT = [
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.push_to_hub=false",
+    "--policy.device=cpu",
+    "--wandb.enable=false",
+    "--env_eval_freq=0",
+]
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("dataset", type=Path, help="a labeled dataset (label-gates, label-prefix)")
+    p.add_argument("--progress", type=Path, required=True, help="the stage-1 run: frozen SS-DTPE and the split")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--rows", default=",".join((*WAM_ROWS, *LEROBOT_ROWS)))
+    p.add_argument("--wam-config", type=Path, default=REPO / "configs" / "wam_cpu.toml")
+    p.add_argument("--samples", type=int, help="training samples per row (steps x batch); default the WAM config's")
+    p.add_argument("--lerobot-batch-size", type=int, default=32, help="batch of the LeRobot rows")
+    p.add_argument("--episodes", type=int, default=50, help="closed-loop episodes per row")
+    p.add_argument("--seed", type=int, default=1000, help="first env reset seed")
+    p.add_argument("--train-seed", type=int, default=0)
+    p.add_argument("--n-action-steps", type=int, help="prowam rows: actions executed per chunk (default the run's)")
+    return p.parse_args(argv)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _timed(out: Path, fn: Any, *args: Any, **kwargs: Any) -> Any:
+    """Run fn and add its wall time to OUT/train_time.json (one entry per training segment)."""
+    path = out / "train_time.json"
+    segments = json.loads(path.read_text())["segments"] if path.is_file() else []
+    start = time.time()
+    result = fn(*args, **kwargs)
+    segments.append(time.time() - start)
+    _write_json(path, {"segments": segments, "total_s": sum(segments)})
+    return result
+
+
+def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, out: Path) -> Path:
+    from prowam_model.checkpoint import last_checkpoint
+    from prowam_model.train_wam import load_wam_config, train_wam
+
+    model_cfg, train_cfg = load_wam_config(args.wam_config)
+    train_cfg = dataclasses.replace(train_cfg, steps=steps, batch_size=batch, seed=args.train_seed)
+    model_cfg = dataclasses.replace(model_cfg, variant=row)
+    run = out / "run"
+    ckpt = last_checkpoint(run) if run.exists() else None
+    if ckpt is None or int(ckpt.name) < steps:
+        resume = ckpt is not None
+        if run.exists() and not resume:
+            import shutil
+
+            shutil.rmtree(run)  # nothing to resume: a run that died before its first checkpoint
+        print(
+            f"[{row}] training {steps} steps x {batch}" + (f", resuming at {ckpt.name}" if resume else ""), flush=True
+        )
+        _timed(out, train_wam, args.dataset, run, args.progress, model_cfg, train_cfg, resume=resume, progress=True)
+    rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
+    by_step = {r["step"]: r["total"] for r in rows}  # a resumed run logs some steps twice: keep the last
+    (out / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in sorted(by_step.items())))
+    return run
+
+
+def _lerobot_done(train_dir: Path, steps: int) -> bool:
+    last = train_dir / "checkpoints" / "last"
+    return last.exists() and int(last.resolve().name) >= steps
+
+
+def train_lerobot_row(
+    args: argparse.Namespace, row: str, steps: int, batch: int, train_ids: list[int], out: Path
+) -> Path:
+    train_dir = out / "train"
+    if not _lerobot_done(train_dir, steps):
+        last = train_dir / "checkpoints" / "last"
+        cmd = [str(Path(sys.executable).parent / "lerobot-train")]
+        if last.exists():
+            start = int(last.resolve().name)
+            cmd += ["--resume=true", f"--config_path={last / 'pretrained_model' / 'train_config.json'}"]
+        else:
+            start = 0
+            if train_dir.exists():
+                import shutil
+
+                shutil.rmtree(train_dir)  # died before its first checkpoint
+            cmd += [
+                *LEROBOT_ROWS[row],
+                *COMMON_LEROBOT,
+                "--dataset.repo_id=local/closed_loop_table",
+                f"--dataset.root={args.dataset.resolve()}",
+                f"--dataset.episodes=[{','.join(map(str, train_ids))}]",
+                f"--output_dir={train_dir}",
+                f"--steps={steps}",
+                f"--batch_size={batch}",
+                f"--seed={args.train_seed}",
+                f"--save_freq={max(1, steps // 4)}",
+                "--log_freq=50",
+                "--num_workers=1",
+            ]
+        print(
+            f"[{row}] lerobot-train {steps} steps x {batch}" + (f", resuming at {start}" if start else ""), flush=True
+        )
+        log = out / f"train_{start:06d}.log"
+        with log.open("w") as f:
+            _timed(out, subprocess.run, cmd, stdout=f, stderr=subprocess.STDOUT, check=True)
+    write_lerobot_loss(out)
+    return train_dir
+
+
+def write_lerobot_loss(out: Path) -> None:
+    """loss.csv from lerobot-train's log lines ("step:... loss:..." every log_freq steps, per segment)."""
+    by_step: dict[int, float] = {}
+    for log in sorted(out.glob("train_*.log")):
+        step = int(log.stem.split("_")[1])
+        for line in log.read_text(errors="replace").splitlines():
+            m = re.search(r"\bstep:\S+ .*\bloss:([0-9.eE+-]+)", line)
+            if m:
+                step += 50
+                by_step[step] = float(m.group(1))
+    (out / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in sorted(by_step.items())))
+
+
+def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> dict[str, Any]:
+    path = out / "closed_loop.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    import gymnasium as gym
+
+    import prowam_env  # noqa: F401 (registers prowam/PickPlace-v0)
+    from prowam_env.rollout import rollout
+
+    if row in WAM_ROWS:
+        from prowam_model.policy import ProWAMPolicy
+
+        policy: Any = ProWAMPolicy.from_run(model, n_action_steps=args.n_action_steps, seed=args.seed)
+        params = sum(p.numel() for p in policy.model.wam.parameters() if p.requires_grad)
+    else:
+        from prowam_env.lerobot_policy import LeRobotPolicy
+
+        policy = LeRobotPolicy(model, seed=args.seed)
+        params = policy.parameters
+    env = gym.make(prowam_env.ENV_ID)
+    try:
+        print(f"[{row}] closed loop, {args.episodes} episodes from seed {args.seed}", flush=True)
+        result = rollout(env.unwrapped, policy, args.episodes, args.seed, progress=True).to_dict()
+    finally:
+        env.close()
+    result["trainable_parameters"] = int(params)
+    _write_json(path, result)
+    return result
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    head = (
+        "| row | size flags | samples (steps x batch) | success [95% Wilson] | S_1 | S_2 | S_3 "
+        "| mean length | train wall | trainable params |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        lo, hi = r["success_ci95"]
+        s = r["stage_completion"]
+        lines.append(
+            f"| {r['row']} | {r['flags'] or '-'} | {r['steps'] * r['batch']} ({r['steps']} x {r['batch']}) | "
+            f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {s['S_1']:.2f} | {s['S_2']:.2f} | {s['S_3']:.2f} | "
+            f"{r['mean_steps']:.1f} | {r['train_wall_s'] / 60:.0f} min | {r['trainable_parameters'] / 1e6:.2f} M |"
+        )
+    return "\n".join(lines)
+
+
+def plot_losses(out: Path, names: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name in names:
+        csv = out / name / "loss.csv"
+        if not csv.is_file():
+            continue
+        pts = [line.split(",") for line in csv.read_text().splitlines()[1:] if line]
+        if pts:
+            ax.plot([int(s) for s, _ in pts], [float(v) for _, v in pts], label=name)
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss (each row's own objective)")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss_curves.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from prowam_model.train_wam import load_wam_config
+
+    names = [r for r in args.rows.split(",") if r]
+    unknown = [r for r in names if r not in WAM_ROWS and r not in LEROBOT_ROWS]
+    if unknown:
+        print(f"closed_loop_table: unknown rows {unknown}; known: {[*WAM_ROWS, *LEROBOT_ROWS]}", file=sys.stderr)
+        return 2
+    split = json.loads((args.progress / "split.json").read_text())
+    train_ids = [int(i) for i in split["train"]]
+    _, wam_train = load_wam_config(args.wam_config)
+    samples = args.samples or wam_train.steps * wam_train.batch_size
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for name in names:
+        out = args.out / name
+        out.mkdir(exist_ok=True)
+        batch = wam_train.batch_size if name in WAM_ROWS else args.lerobot_batch_size
+        steps = math.ceil(samples / batch)
+        if name in WAM_ROWS:
+            model = train_wam_row(args, name, steps, batch, out)
+            flags = ""
+        else:
+            model = train_lerobot_row(args, name, steps, batch, train_ids, out)
+            flags = " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
+        result = evaluate_row(args, name, model, out)
+        wall = (
+            json.loads((out / "train_time.json").read_text())["total_s"] if (out / "train_time.json").is_file() else 0.0
+        )
+        results.append({"row": name, "flags": flags, "steps": steps, "batch": batch, "train_wall_s": wall, **result})
+        print(f"[{name}] success {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
+    text = table(results)
+    (args.out / "table.md").write_text(text + "\n")
+    _write_json(args.out / "table.json", [{k: v for k, v in r.items() if k != "per_episode"} for r in results])
+    plot_losses(args.out, names)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
