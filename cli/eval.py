@@ -164,7 +164,13 @@ def _closed_loop(args: argparse.Namespace) -> int:
     except (EnvSetupError, EnvError, PolicyError) as err:
         return fail(str(err))
     sk = "  ".join(f"{name} {s:.2f}" for name, s in m["stage_completion"].items())
-    print(f"{m['variant']} in {m['env']}: {m['episodes']} episodes, success rate {m['success_rate']:.2f}; {sk}")
+    lo, hi = m["success_ci95"]
+    print(
+        f"{m['variant']} in {m['env']}: {m['episodes']} episodes, success rate {m['success_rate']:.2f} "
+        f"[95% {lo:.2f}, {hi:.2f}]; {sk}"
+    )
+    if m.get("first_close_error_mm_median") is not None:
+        print(f"median TCP-to-cube distance at the first close command: {m['first_close_error_mm_median']:.1f} mm")
     if m.get("video_path"):
         print(f"video of the first rollout: {m['video_path']}")
     print(f"wrote {Path(m['out']) / 'closed_loop.json'}")

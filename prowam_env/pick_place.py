@@ -187,6 +187,7 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._held = False
         self._tcp_M_cube = pin.SE3.Identity()
         self._stages = [False] * len(STAGES)
+        self._first_close_m: float | None = None  # TCP-to-cube distance when a close was first commanded
         self._frame = self._render_frame()
         return self._observation(), self._info()
 
@@ -194,6 +195,9 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         """Track the 7 joint targets and the gripper width command for 1/15 s."""
         self._scene()
         a = self._check_action(action)
+        if self._first_close_m is None and a[7] < CUBE_SIZE:  # a diagnostic: how far off the first grasp was
+            tcp = fk_tcp(self.model, self._data, self._q)
+            self._first_close_m = float(np.linalg.norm(tcp.actInv(self._oMcube.translation)))
         for _ in range(self.config.substeps):
             self._substep(a[:7], float(a[7]))
         self.steps += 1
@@ -301,6 +305,7 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             "is_success": self._stages[-1],
             "held": self._held,
             "cube_position": self._oMcube.translation.copy(),
+            "first_close_tcp_to_cube_m": self._first_close_m,  # None until the gripper is first told to close
             "scene_seed": self.scene_seed,
             "scene_index": self.scene_index,
         }

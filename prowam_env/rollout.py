@@ -42,6 +42,7 @@ class EpisodeOutcome:
     success: bool
     stages: tuple[bool, ...]  # latched grasp, transport, place
     steps: int  # control steps taken (15 Hz)
+    first_close_error_mm: float | None = None  # TCP-to-cube distance at the first close command (env's info)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -82,6 +83,7 @@ class RolloutResult:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: aggregates, S_k by name, and the per-episode outcomes."""
+        closes = [e.first_close_error_mm for e in self.episodes if e.first_close_error_mm is not None]
         return {
             "episodes": len(self.episodes),
             "success_rate": self.success_rate,
@@ -89,6 +91,7 @@ class RolloutResult:
             "stage_completion": {f"S_{k}": s for k, s in enumerate(self.stage_completion, start=1)},
             "stage_names": list(self.stage_names),
             "mean_steps": float(np.mean([e.steps for e in self.episodes])),
+            "first_close_error_mm_median": float(np.median(closes)) if closes else None,
             "video_path": self.video_path,
             "per_episode": [{**asdict(e), "stages": list(e.stages)} for e in self.episodes],
         }
@@ -146,7 +149,9 @@ def rollout(
             if record:
                 frames.append(task_env.render())
         stages = tuple(bool(info.get("stages", {}).get(name, False)) for name in STAGES)
-        outcomes.append(EpisodeOutcome(seed + i, task, bool(info.get("is_success", False)), stages, steps))
+        close_m = info.get("first_close_tcp_to_cube_m")
+        close_mm = None if close_m is None else 1000.0 * float(close_m)
+        outcomes.append(EpisodeOutcome(seed + i, task, bool(info.get("is_success", False)), stages, steps, close_mm))
         logger.info("episode %d (seed %d): success %s, stages %s, %d steps", i, seed + i, stages[-1], stages, steps)
     if video_path is not None:
         _write_video(Path(video_path), frames)

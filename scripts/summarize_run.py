@@ -42,6 +42,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(
             ("closed loop", f"success rate ({cl['episodes']} episodes, {cl['env']})", f"{cl['success_rate']:.2f}")
         )
+        if "success_ci95" in cl:
+            lo, hi = cl["success_ci95"]
+            rows.append(("closed loop", "success rate, 95% Wilson interval", f"[{lo:.2f}, {hi:.2f}]"))
+        if cl.get("first_close_error_mm_median") is not None:
+            close_mm = cl["first_close_error_mm_median"]
+            rows.append(("closed loop", "median TCP-to-cube distance at first close (mm)", f"{close_mm:.1f}"))
         for name, value in cl["stage_completion"].items():
             stage = cl["stage_names"][int(name[2:]) - 1]
             rows.append(("closed loop", f"cumulative stage completion {name} (.. {stage})", f"{value:.2f}"))

@@ -186,6 +186,20 @@ def test_closing_at_the_cube_grasps_it_and_elsewhere_does_not(env: PickPlaceEnv)
     assert 2 * obs[OBS_STATE][7] == pytest.approx(0.0, abs=1e-7)  # closed on nothing
     assert env.scene is not None
     assert info["cube_position"] == pytest.approx([*env.scene.cube_xy, CUBE_SIZE / 2])
+    assert info["first_close_tcp_to_cube_m"] == pytest.approx(0.04, abs=1e-4)  # where the first close was commanded
+
+
+def test_first_close_distance_is_none_until_a_close_is_commanded(env: PickPlaceEnv) -> None:
+    obs, info = env.reset(seed=0)
+    assert info["first_close_tcp_to_cube_m"] is None
+    q = obs[OBS_STATE].astype(float)
+    _, _, _, _, info = env.step(np.append(q[:7], 0.08))  # open: no close yet
+    assert info["first_close_tcp_to_cube_m"] is None
+    _, _, _, _, info = env.step(np.append(q[:7], 0.0))
+    first = info["first_close_tcp_to_cube_m"]
+    assert first is not None and first > 0.1  # the start pose is far above the cube
+    _, _, _, _, info = env.step(np.append(q[:7], 0.0))
+    assert info["first_close_tcp_to_cube_m"] == first  # only the first close counts
 
 
 def test_stages_latch_only_in_order(env: PickPlaceEnv) -> None:

@@ -21,6 +21,7 @@ from prowam_env import (
     ScriptedExpert,
     cumulative_stage_completion,
     rollout,
+    wilson_interval,
 )
 from prowam_env.world import GRIPPER_OPEN_CMD
 
@@ -67,6 +68,10 @@ def test_expert_rollout_succeeds_and_writes_the_first_episode_video(tmp_path: Pa
     assert summary["stage_completion"] == {"S_1": 1.0, "S_2": 1.0, "S_3": 1.0}
     assert summary["video_path"] == str(video)
     assert [e["seed"] for e in summary["per_episode"]] == [10, 11, 12]
+    assert summary["success_ci95"] == pytest.approx(list(wilson_interval(3, 3)))
+    # the expert closes with the TCP on the cube centre (well inside the 15 mm grasp tolerance)
+    assert all(e.first_close_error_mm is not None and e.first_close_error_mm < 5.0 for e in result.episodes)
+    assert summary["first_close_error_mm_median"] < 5.0
 
 
 def test_open_gripper_policy_never_grasps() -> None:
@@ -103,3 +108,14 @@ def test_rollout_rejects_bad_policy_output_and_episode_count() -> None:
         rollout(env, FlatPolicy(), episodes=1, seed=0)
     with pytest.raises(EnvError, match="episodes must be >= 1"):
         rollout(env, FlatPolicy(), episodes=0, seed=0)
+
+
+def test_wilson_interval_known_values_and_bad_counts() -> None:
+    assert wilson_interval(10, 20) == pytest.approx((0.2993, 0.7007), abs=1e-4)
+    lo, hi = wilson_interval(0, 20)  # 0 of 20 still allows 16%
+    assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.1611, abs=1e-4)
+    assert wilson_interval(50, 50) == pytest.approx((0.9287, 1.0), abs=1e-4)
+    with pytest.raises(EnvError, match="0 <= successes <= n"):
+        wilson_interval(3, 2)
+    with pytest.raises(EnvError, match="n >= 1"):
+        wilson_interval(0, 0)
