@@ -64,3 +64,9 @@ def test_a_row_trains_evaluates_and_a_rerun_skips_it(
     assert (out / "prowam" / "closed_loop.json").stat().st_mtime_ns == stamp
     assert "training" not in capsys.readouterr().out
     assert closed_loop_table.main([*args[:5], "--rows", "bogus"]) == 2
+    # the image-swap probe reads the same run: one line per pair, then the mean
+    import image_swap_probe
+
+    assert image_swap_probe.main([str(out / "prowam" / "run"), str(root), "--frame", "2", "--pairs", "2"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3 and "A with B's image" in lines[0] and lines[-1].startswith("mean shift")
