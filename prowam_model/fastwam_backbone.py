@@ -196,8 +196,8 @@ class PooledPixelVAE(nn.Module):
     """Parameter-free stand-in for the Wan2.2 VAE with its interface and compression.
 
     LeRobot's ``WanVideoVAE38`` only wraps a pretrained diffusers ``AutoencoderKLWan`` (48
-    channels fixed), so the tiny backbone uses pooled-pixel patch latents instead (DESIGN.md
-    section 6: a frozen encoder, never a frozen random network). Like Wan2.2: 16x spatial, 4x
+    channels fixed), so the tiny backbone uses pooled-pixel patch latents instead (a frozen
+    encoder that needs no weights, never a frozen random network). Like Wan2.2: 16x spatial, 4x
     temporal with the first frame on its own, pixels in [-1, 1]::
 
         (B, 3, 1 + 4k, H, W) -> frame 0 | means of frames 4i+1..4i+4 -> avg-pool 8 -> pixel-unshuffle 2

@@ -44,7 +44,7 @@ class HPIMConfig:
     nu: float = 1.0  # nu, sharpness of the middle-layer emphasis
     eps: float = 1e-4  # epsilon of log(beta + eps) (eq:hpim_logit_modulation)
     lambda_gate: float = 0.05  # lambda_gate, weight of L_gate (eq:hpim_training_objective)
-    # Ablation switches (DESIGN.md section 6).
+    # Ablation switches (each one row of the paper's ablations).
     gate: str = "learned"  # one of GATES
     relevance: str = "learned"  # one of RELEVANCES
     schedule: str = "middle"  # one of SCHEDULES

@@ -9,7 +9,7 @@ on the action-query -> future-key logits). The sequence layout is::
     [ context (text, state, progress, current frame) | future latents (F) | actions (H_a) ]
       <------------------ video expert --------------> <-- action expert -->
 
-``joint_mask`` builds the joint-variant mask of DESIGN.md section 6; ``future_to_action=False``
+``joint_mask`` builds the joint variant's attention mask; ``future_to_action=False``
 gives the action-only variant (action -> future closed).
 """
 

@@ -59,7 +59,7 @@ class SSDTPEConfig:
     # (README "What stage 1 learns"). Run configs saved before this switch existed load with True.
     ffn_residual: bool = False
 
-    # Progress-source control ("time-only" variant, DESIGN.md section 6).
+    # Progress-source control ("time-only" variant of the ablations).
     inputs: str = "full"  # one of INPUTS; "time_only" replaces E_t by an embedding of t / mean_episode_length
     mean_episode_length: float = 100.0  # training set's mean episode length in frames (set by the caller)
 

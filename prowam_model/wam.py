@@ -1,12 +1,14 @@
 """The joint video-action World Action Model with HPIM (paper Sec. 3.1 and 4.3), small backbone.
 
-Future video latents come from a frozen encoder behind ``LatentEncoder`` (default: the
-parameter-free pooled-pixel patch latents of DESIGN.md section 6); both streams are trained by
+Future video latents come from a frozen encoder behind ``LatentEncoder`` (``latents.py``; default:
+a small convolutional autoencoder fitted on the training frames, then frozen; the paper's is the
+frozen Wan2.2 VAE); both streams are trained by
 rectified flow matching (``flow.py``) in one Mixture-of-Transformers (``mot.py``); HPIM
 (``hpim.py``) turns the frozen SS-DTPE progress tokens into an additive bias on the
 action-query -> future-key logits. Variants (``WAMConfig.variant``):
 
-- ``prowam``: joint mask + progress tokens in the context + HPIM modulation;
+- ``prowam``: joint mask + progress tokens in the context + HPIM modulation (``progress_routing =
+  "hpim"`` keeps Z_t out of the context, the paper's routing: progress only through HPIM);
 - ``no_hpim``: the paper's "SS-DTPE only" (progress tokens in the context, no modulation);
 - ``action_only``: as ``no_hpim`` with the action -> future pathway cut (L_vid kept);
 - ``joint``: the plain joint WAM (no progress at all).

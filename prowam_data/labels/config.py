@@ -1,7 +1,7 @@
 """Parameters of the weak labelers, one dataclass each, read from TOML.
 
 Symbols refer to the paper's appendix "Automatic Weak-Supervision Construction for
-Global Modulation" and Sec. 4.2 (``../shared/paper/prowam.tex``). Example
+Global Modulation" and Sec. 4.2 of the ProWAM paper. Example
 (``sample_data/labels.toml`` is a full one)::
 
     [robot]                     # defaults come from the dataset's prowam metadata
