@@ -3,7 +3,7 @@
 Each case is built from a real log (sample_data episodes, shared/realdata when present),
 then read in full (open_log, topics, metadata, every supported topic, decode_image on
 images) under an alarm and an address-space limit. Only ReaderError may escape, with a
-one-line message naming the log. The long run is ``tests/fuzz/run_fuzz.py`` (see README).
+one-line message naming the log. The long run is ``tests/fuzz/run_fuzz.py`` (see ``docs/longer_runs.md``).
 """
 
 from __future__ import annotations
