@@ -20,10 +20,10 @@ import sys  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 
 from prowam_cli import eval as eval_cmd  # noqa: E402
-from prowam_cli import ingest, inspect, label_gates, label_prefix, train  # noqa: E402
+from prowam_cli import export, ingest, inspect, label_gates, label_prefix, train  # noqa: E402
 from prowam_data import __version__  # noqa: E402
 
-COMMANDS = (ingest, label_gates, label_prefix, train, eval_cmd, inspect)
+COMMANDS = (ingest, label_gates, label_prefix, train, eval_cmd, export, inspect)
 
 
 def build_parser() -> argparse.ArgumentParser:

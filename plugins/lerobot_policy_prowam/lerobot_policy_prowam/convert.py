@@ -92,3 +92,57 @@ def load_lerobot_prowam(folder: Path) -> tuple[dict[str, Any], Any, Path]:
         "val_episodes": p_config.get("val_episodes", []),  # the stage-1 split (SS-DTPE never saw them)
     }
     return config, policy.model.eval(), folder
+
+
+def export_prowam_run(run: Path, out: Path, checkpoint: Path | None = None) -> Path:
+    """A ``prowam train --stage wam`` run as a LeRobot prowam ``pretrained_model`` folder in ``out``.
+
+    What ``lerobot-eval --policy.path=OUT`` and ``ProWAMPolicy.from_pretrained`` read: ``config.json``
+    (``--policy.type=prowam`` with the run's WAM config, the frozen SS-DTPE's config and checkpoint,
+    and the features LeRobot's ``make_policy`` derives from the run's dataset), ``model.safetensors``
+    (the frozen SS-DTPE and the WAM, the run's weights unchanged) and the pre/post-processors with
+    the dataset's ``meta/stats.json`` statistics, which ``prowam train --stage wam`` normalised with.
+    """
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_policy_prowam.configuration_prowam import ProWAMConfig
+    from lerobot_policy_prowam.modeling_prowam import ProWAMPolicy, loading_checkpoint
+    from lerobot_policy_prowam.processor_prowam import make_prowam_pre_post_processors
+    from prowam_model.fastwam_backbone import FastWAMBackboneConfig
+    from prowam_model.train_wam import load_wam_run
+    from prowam_model.wam import WAMConfig
+
+    config, model, ckpt = load_wam_run(Path(run), checkpoint)
+    if config.get("format") == "lerobot":
+        raise CheckpointError(f"{run}: already a LeRobot prowam checkpoint ({ckpt})")
+    dataset = Path(config["dataset"])
+    try:
+        meta = LeRobotDatasetMetadata("local/prowam_export", root=dataset)
+    except Exception as err:  # noqa: BLE001 - LeRobot raises several types for a missing or bad dataset
+        raise CheckpointError(f"{run}: its dataset {dataset} is not readable ({err})") from err
+    features = dataset_to_policy_features(meta.features)
+    outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+    cfg = ProWAMConfig(
+        device="cpu",
+        push_to_hub=False,
+        input_features={k: f for k, f in features.items() if k not in outputs},
+        output_features=outputs,
+        progress_checkpoint=str(config["progress_checkpoint"]),
+        progress_config=dict(config["progress_config"]),  # the stage-1 config, with its split
+        image_key=config["image_key"],
+        dataset_root=str(dataset.resolve()),
+        backbone=config.get("backbone", "small"),
+        wam=WAMConfig.from_dict(config["model"]),
+        fastwam=FastWAMBackboneConfig.from_dict(config["fastwam"]) if "fastwam" in config else FastWAMBackboneConfig(),
+    )
+    with loading_checkpoint():  # the SS-DTPE is built from its config; its weights are the run's
+        policy = ProWAMPolicy(cfg)
+    policy.model.load_state_dict(model.state_dict(), strict=True)
+    out = Path(out)
+    policy.save_pretrained(out)
+    preprocessor, postprocessor = make_prowam_pre_post_processors(cfg, meta.stats)
+    preprocessor.save_pretrained(out)
+    postprocessor.save_pretrained(out)
+    return out.resolve()

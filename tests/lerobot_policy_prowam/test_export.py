@@ -1,0 +1,77 @@
+"""``prowam export``: a ``prowam train --stage wam`` run as a LeRobot prowam checkpoint that LeRobot's
+``lerobot-eval`` runs and that opens back as the same model and normalisation."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from wam_helpers import TINY_W, tiny_stage1
+
+from prowam_cli.main import main
+from prowam_model.train_wam import WAMTrainConfig, load_wam_run, train_wam
+
+pytestmark = pytest.mark.filterwarnings("ignore:CUDA is not available:UserWarning")
+
+
+@pytest.fixture(scope="module")
+def exported(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(a tiny stage-2 run, its export by the CLI)."""
+    root, progress = tiny_stage1(sample_dataset, tmp_path_factory.mktemp("export"))
+    run = root.parent / "wam"
+    train_wam(root, run, progress, TINY_W, WAMTrainConfig(steps=2, batch_size=4, warmup_steps=0, checkpoint_every=2))
+    out = root.parent / "wam_lerobot"
+    assert main(["export", str(run), "--out", str(out)]) == 0
+    return run, out
+
+
+def test_the_export_opens_as_the_same_model_and_normalisation(exported: tuple[Path, Path]) -> None:
+    run, out = exported
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"} <= {
+        p.name for p in out.iterdir()
+    }
+    assert json.loads((out / "config.json").read_text())["type"] == "prowam"
+    config, model, _ = load_wam_run(run)
+    back, model_back, _ = load_wam_run(out)  # through the LeRobot checkpoint reader
+    assert back["format"] == "lerobot" and back["model"] == config["model"]
+    a, b = model.state_dict(), model_back.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for key in ("state_norm", "action_norm"):  # LeRobot's (x - mean) / (std + 1e-8) against the run's
+        np.testing.assert_allclose(back[key]["mean"], config[key]["mean"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(back[key]["std"], config[key]["std"], rtol=1e-6, atol=1e-7)
+
+
+def test_lerobot_eval_runs_the_exported_run(exported: tuple[Path, Path], tmp_path: Path) -> None:
+    _, folder = exported
+    out = tmp_path / "eval"
+    cmd = [
+        str(Path(sys.executable).with_name("lerobot-eval")),
+        f"--policy.path={folder}",
+        "--policy.device=cpu",
+        "--env.type=prowam_pickplace",
+        "--env.episode_length=12",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={out}",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+
+
+def test_export_refuses_a_non_empty_folder_and_a_missing_run(
+    exported: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run, folder = exported
+    assert main(["export", str(run), "--out", str(folder)]) == 1
+    assert "exists and is not empty" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "nothing"), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("prowam: error:") and "nothing" in err
