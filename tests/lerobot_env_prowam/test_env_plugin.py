@@ -4,7 +4,6 @@ conventions and draws the scenes of ``prowam/PickPlace-v0``, the scripted expert
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot_helpers import lerobot_eval
 
 pytestmark = pytest.mark.filterwarnings("ignore:CUDA is not available:UserWarning")
 
@@ -110,24 +110,8 @@ def _train_tiny_act(dataset: Path, out: Path) -> Path:
     return out / "checkpoints" / "last" / "pretrained_model"
 
 
-def _lerobot_eval(policy: Path, out: Path) -> dict:
-    cmd = [
-        _bin("lerobot-eval"),
-        f"--policy.path={policy}",
-        "--policy.device=cpu",
-        "--env.type=prowam_pickplace",
-        "--env.episode_length=12",
-        "--eval.n_episodes=1",
-        "--eval.batch_size=1",
-        f"--output_dir={out}",
-    ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads((out / "eval_info.json").read_text())
-
-
 def test_lerobot_eval_runs_a_stock_act_checkpoint_on_the_prowam_env(sample_dataset: Path, tmp_path: Path) -> None:
     checkpoint = _train_tiny_act(sample_dataset, tmp_path / "act")
-    info = _lerobot_eval(checkpoint, tmp_path / "eval")
+    info = lerobot_eval(checkpoint, tmp_path / "eval")
     overall = info["overall"]
     assert overall["n_episodes"] == 1 and 0.0 <= overall["pc_success"] <= 100.0

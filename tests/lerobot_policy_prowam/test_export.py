@@ -4,14 +4,12 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from lerobot_helpers import lerobot_eval
 from wam_helpers import TINY_W, tiny_stage1
 
 from prowam_cli.main import main
@@ -49,21 +47,8 @@ def test_the_export_opens_as_the_same_model_and_normalisation(exported: tuple[Pa
 
 def test_lerobot_eval_runs_the_exported_run(exported: tuple[Path, Path], tmp_path: Path) -> None:
     _, folder = exported
-    out = tmp_path / "eval"
-    cmd = [
-        str(Path(sys.executable).with_name("lerobot-eval")),
-        f"--policy.path={folder}",
-        "--policy.device=cpu",
-        "--env.type=prowam_pickplace",
-        "--env.episode_length=12",
-        "--eval.n_episodes=1",
-        "--eval.batch_size=1",
-        f"--output_dir={out}",
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert json.loads((out / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    info = lerobot_eval(folder, tmp_path / "eval")
+    assert info["overall"]["n_episodes"] == 1
 
 
 def test_export_refuses_a_non_empty_folder_and_a_missing_run(

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot_helpers import lerobot_eval
 from torch.utils.data import default_collate
 from wam_helpers import TINY_W, tiny_stage1
 
@@ -150,21 +151,8 @@ def test_lerobot_train_saves_a_checkpoint_that_prowam_eval_and_lerobot_open(
 
 def test_lerobot_eval_runs_the_prowam_checkpoint_on_the_prowam_env(lerobot_run: Path, tmp_path: Path) -> None:
     """``lerobot-eval --policy.path=... --env.type=prowam_pickplace``, neither plugin named by a flag."""
-    out = tmp_path / "eval"
-    cmd = [
-        str(Path(sys.executable).with_name("lerobot-eval")),
-        f"--policy.path={lerobot_run / 'checkpoints' / 'last' / 'pretrained_model'}",
-        "--policy.device=cpu",
-        "--env.type=prowam_pickplace",
-        "--env.episode_length=12",
-        "--eval.n_episodes=1",
-        "--eval.batch_size=1",
-        f"--output_dir={out}",
-    ]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+    info = lerobot_eval(lerobot_run / "checkpoints" / "last" / "pretrained_model", tmp_path / "eval")
+    overall = info["overall"]
     assert overall["n_episodes"] == 1 and np.isfinite(overall["avg_sum_reward"])
 
 
