@@ -317,7 +317,10 @@ class ProWAMPolicy(PreTrainedPolicy):
         latents = getattr(wam, "latents", None)
         if not isinstance(latents, ConvAutoencoder) or bool(latents.fitted):
             return
-        episodes = [e for e in data.episodes if e.base.episode_index in train_ids] or data.episodes
+        episodes = [e for e in data.episodes if e.base.episode_index in train_ids]
+        if not episodes:  # another dataset than stage 1's: its split says nothing here
+            logger.warning("prowam: no stage-1 training episode in %s; fitting the autoencoder on all", root)
+            episodes = data.episodes
         frames = wam_frames(root, episodes, data.image_key, wam.cfg.image_size)
         logger.info("prowam: fitting the autoencoder latent on %d training episodes of %s", len(frames), root)
         device = latents.latent_mean.device
