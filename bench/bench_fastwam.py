@@ -29,14 +29,13 @@ from pathlib import Path
 import torch
 from torch import nn
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from prowam_model.fastwam_backbone import (  # noqa: E402
+from prowam_model.wam.fastwam_backbone import (
     FastWAMBackbone,
     FastWAMBackboneConfig,
     build_fastwam_backbone,
 )
+
+REPO = Path(__file__).resolve().parents[1]
 
 DTYPES = {"fp32": "float32", "float32": "float32", "bf16": "bfloat16", "bfloat16": "bfloat16"}
 

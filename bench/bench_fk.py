@@ -11,18 +11,17 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from _common import cpu_model
+
+from prowam_data.kinematics import Robot, ee_positions, load_robot
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from prowam_data.kinematics import Robot, ee_positions, load_robot  # noqa: E402
 
 
 def bare_loop(robot: Robot, qs: np.ndarray) -> np.ndarray:
@@ -43,17 +42,6 @@ def best_rate(fn: Callable[[], np.ndarray], n: int, repeats: int) -> tuple[float
         result = fn()
         best = min(best, time.perf_counter() - t0)
     return n / best, result
-
-
-def cpu_model() -> str:
-    """CPU model name from /proc/cpuinfo (Linux), else whatever platform knows."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def main() -> None:

@@ -11,7 +11,6 @@ the same bag (the floor any ROS-bag converter pays).
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
 import sys
@@ -21,35 +20,18 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _common import JOINTS, frames_of, mapping_text, rosbags_floor
+
+from prowam_data.logwriter import LogMessage, f64_array, header, write_log
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
-from prowam_data.logwriter import LogMessage, f64_array, header, write_log  # noqa: E402
-
-JOINTS = [f"joint{i}" for i in range(1, 8)] + ["finger_joint1", "finger_joint2"]
 TYPES = {
     "/joint_states": "sensor_msgs/msg/JointState",
     "/joint_command": "std_msgs/msg/Float64MultiArray",
     "/camera/image/compressed": "sensor_msgs/msg/CompressedImage",
     "/instruction": "std_msgs/msg/String",
 }
-MAPPING = """
-[dataset]
-fps = 15
-[task]
-source = "topic"
-topic = "/instruction"
-[features."observation.state"]
-topic = "/joint_states"
-joints = {joints}
-interpolation = "linear"
-[features.action]
-topic = "/joint_command"
-field = "data[0:7]"
-[features."observation.images.cam"]
-topic = "/camera/image/compressed"
-"""
 
 
 def large_bag(path: Path, seconds: int, js_hz: int, cam_hz: int, width: int, height: int) -> None:
@@ -89,19 +71,6 @@ def large_bag(path: Path, seconds: int, js_hz: int, cam_hz: int, width: int, hei
     write_log(path, "ros1", TYPES, msgs)
 
 
-def rosbags_floor(path: Path) -> tuple[float, int]:
-    """Seconds to read and deserialize every message with plain rosbags."""
-    from rosbags.highlevel import AnyReader
-
-    t = time.perf_counter()
-    n = 0
-    with AnyReader([path]) as reader:
-        for conn, _, raw in reader.messages():
-            reader.deserialize(raw, conn.msgtype)
-            n += 1
-    return time.perf_counter() - t, n
-
-
 def run_ingest(sources: list[Path], mapping: Path, out: Path) -> tuple[float, int]:
     """(wall seconds, peak RSS in MB of the ingest process) of one ``prowam ingest``."""
     prowam = Path(sys.executable).parent / "prowam"
@@ -123,10 +92,6 @@ def size_mb(paths: list[Path]) -> float:
     for p in paths:
         total += sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else p.stat().st_size
     return total / 1e6
-
-
-def frames_of(dataset: Path) -> int:
-    return int(json.loads((dataset / "meta" / "info.json").read_text())["total_frames"])
 
 
 def main() -> int:
@@ -159,7 +124,7 @@ def main() -> int:
         floor_s, n_msgs = rosbags_floor(bag)
         print(f"rosbags read + deserialize: {n_msgs} messages in {floor_s:.2f} s = {n_msgs / floor_s:.0f} msg/s")
         mapping = tmp / "mapping.toml"
-        mapping.write_text(MAPPING.format(joints=json.dumps(JOINTS)))
+        mapping.write_text(mapping_text())
         dt, rss = run_ingest([bag], mapping, tmp / "large")
         n = frames_of(tmp / "large")
         print(

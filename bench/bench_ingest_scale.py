@@ -20,7 +20,6 @@ of the children) and the sum over the process tree (sampled from /proc).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import shutil
@@ -36,34 +35,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _common import JOINTS, cpu_model, frames_of, mapping_text, prowam, rosbags_floor
+
+from prowam_data.logwriter import LogMessage, f64_array, header, write_log
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
-
-from bench_fk import cpu_model  # noqa: E402
-
-from prowam_data.logwriter import LogMessage, f64_array, header, write_log  # noqa: E402
 
 RSS_BOUND_MB = 1536
-JOINTS = [f"joint{i}" for i in range(1, 8)] + ["finger_joint1", "finger_joint2"]
 T0 = 1_700_000_000 * 10**9
-MAPPING = """
-[dataset]
-fps = 15
-[task]
-source = "topic"
-topic = "/instruction"
-[features."observation.state"]
-topic = "/joint_states"
-joints = {joints}
-interpolation = "linear"
-[features.action]
-topic = "/joint_command"
-field = "data[0:7]"
-[features."observation.images.cam"]
-topic = "{camera}"
-"""
 
 
 # ---------------------------------------------------------------- generated logs
@@ -228,14 +207,6 @@ def measure(cmd: list[str]) -> Run:
     return Run(float(dt), float(cpu), int(rss_kb) // 1024, peak[0] // 1024, peak[1] // 1024)
 
 
-def prowam(*args: str | Path) -> list[str]:
-    return [str(Path(sys.executable).parent / "prowam"), *map(str, args)]
-
-
-def frames_of(dataset: Path) -> int:
-    return int(json.loads((dataset / "meta" / "info.json").read_text())["total_frames"])
-
-
 def encode_alone(frames: Iterator[np.ndarray], fps: int, out: Path) -> tuple[float, float, int]:
     """(wall s, CPU s, frames) to encode ``frames`` with PyAV and LeRobot's codec settings, nothing else."""
     import av
@@ -268,19 +239,6 @@ def encode_alone(frames: Iterator[np.ndarray], fps: int, out: Path) -> tuple[flo
     return wall, cpu, n
 
 
-def rosbags_floor(path: Path) -> tuple[float, int]:
-    """Seconds to read and deserialize every message of ``path`` with plain rosbags."""
-    from rosbags.highlevel import AnyReader
-
-    t = time.perf_counter()
-    n = 0
-    with AnyReader([path]) as reader:
-        for conn, _, raw in reader.messages():
-            reader.deserialize(raw, conn.msgtype)
-            n += 1
-    return time.perf_counter() - t, n
-
-
 # ---------------------------------------------------------------- the two parts
 
 
@@ -291,7 +249,7 @@ def speedup(tmp: Path, episodes: int, seconds: float) -> None:
     for i in range(episodes):
         speed_episode(logs / f"ep{i:02d}.bag", "ros1", seconds, seed=i)
     mapping = tmp / "mapping.toml"
-    mapping.write_text(MAPPING.format(joints=json.dumps(JOINTS), camera="/camera/image/compressed"))
+    mapping.write_text(mapping_text("/camera/image/compressed"))
     print(
         f"speed-up set: {episodes} ROS1 episodes of {seconds:.0f} s (JPEG 320x240 at 15 Hz, JointState 100 Hz), "
         f"written in {time.perf_counter() - t:.1f} s"
@@ -359,7 +317,7 @@ def big(tmp: Path, gb: float, fmt: str) -> None:
         rate = size / 1e6 / floor_s
         print(f"rosbags read + deserialize every message: {n_msgs} in {floor_s:.1f} s = {rate:.0f} MB/s")
     mapping = tmp / "mapping_big.toml"
-    mapping.write_text(MAPPING.format(joints=json.dumps(JOINTS), camera="/camera/image_raw"))
+    mapping.write_text(mapping_text("/camera/image_raw"))
     out = tmp / "out_big"
     r = measure(prowam("ingest", path, "--mapping", mapping, "--out", out, "--no-progress"))
     n = frames_of(out)

@@ -25,22 +25,21 @@ import tempfile
 import time
 from pathlib import Path
 
+# ruff: noqa: E402 (the environment and LeRobot's log level are set before tqdm and LeRobot are imported)
 os.environ.setdefault("TQDM_DISABLE", "1")
 logging.getLogger("lerobot").setLevel(logging.ERROR)  # torchcodec fallback notices
 
-import numpy as np  # noqa: E402
+import numpy as np
+from _common import cpu_model
+from bench_fk import bare_loop
+
+from prowam_data.kinematics import ee_positions, load_robot
+from prowam_data.labels import label_gates, label_prefix, load_label_config
+from prowam_data.readers import ArrayRecord, JointStateRecord, open_log
+from prowam_data.sync import Stream, resample
+from prowam_model.text import load_tokenizer
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
-
-from bench_fk import bare_loop, cpu_model  # noqa: E402
-
-from prowam_data.kinematics import ee_positions, load_robot  # noqa: E402
-from prowam_data.labels import label_gates, label_prefix, load_label_config  # noqa: E402
-from prowam_data.readers import ArrayRecord, JointStateRecord, open_log  # noqa: E402
-from prowam_data.sync import Stream, resample  # noqa: E402
-from prowam_model.text import load_tokenizer  # noqa: E402
 
 FPS = 15
 LABELS = REPO / "sample_data" / "labels.toml"

@@ -20,11 +20,10 @@ from pathlib import Path
 
 os.environ.setdefault("TQDM_DISABLE", "1")
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     import gymnasium as gym
 
     import prowam_env  # noqa: F401
-    from prowam_model.policy import ProWAMPolicy
+    from prowam_model.wam.policy import ProWAMPolicy
 
     policy = ProWAMPolicy.from_run(args.run, device=args.device)
     env = gym.make("prowam/PickPlace-v0").unwrapped

@@ -66,7 +66,7 @@ def worker(args: argparse.Namespace) -> None:
     import torch
 
     from prowam_model import distributed as dist
-    from prowam_model.train_progress import load_config, train_progress
+    from prowam_model.progress.train import load_config, train_progress
 
     torch.set_num_threads(args.threads)
 
@@ -101,9 +101,11 @@ def bare_step(args: argparse.Namespace, model_cfg: object, train_cfg: object) ->
     import torch
     from lerobot.utils.random_utils import set_seed
 
-    from prowam_model.data import WindowStream, load_episodes
+    from prowam_model.episodes import load_episodes
+    from prowam_model.progress.data import WindowStream
+    from prowam_model.progress.model import ProgressModel, task_text
+    from prowam_model.progress.train import window_losses
     from prowam_model.text import load_text_encoder
-    from prowam_model.train_progress import ProgressModel, task_text, window_losses
 
     set_seed(0)
     dev = torch.device(args.device)

@@ -29,10 +29,9 @@ from pathlib import Path
 os.environ.setdefault("TQDM_DISABLE", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import torch  # noqa: E402
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,9 +50,11 @@ def main(argv: list[str] | None = None) -> int:
 
     import dataclasses
 
-    from prowam_model.train_wam import ProWAM, load_progress_run, load_wam_config, prepare
-    from prowam_model.wam import JointWAM
-    from prowam_model.wam_data import FrameSampler, collate
+    from prowam_model.progress.model import load_progress_run
+    from prowam_model.wam.data import FrameSampler, collate, prepare
+    from prowam_model.wam.joint_wam import JointWAM
+    from prowam_model.wam.model import ProWAM
+    from prowam_model.wam.train import load_wam_config
 
     dev = torch.device(args.device)
     model_cfg, train_cfg = load_wam_config(args.config)

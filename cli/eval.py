@@ -56,8 +56,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def _stage_of(run_dir: Path) -> str | None:
     """The stage of a prowam run, "wam" for a LeRobot ``prowam`` checkpoint (lerobot-train), else None."""
-    from lerobot_policy_prowam.convert import lerobot_prowam_folder
-    from prowam_model.checkpoint import last_checkpoint, read_config
+    from prowam_model.checkpoint import last_checkpoint, lerobot_prowam_folder, read_config
 
     if lerobot_prowam_folder(run_dir) is not None:
         return "wam"
@@ -68,7 +67,7 @@ def _stage_of(run_dir: Path) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
-    from prowam_model.data import DataError
+    from prowam_model.episodes import DataError
     from prowam_model.text import TextError
 
     errors = (CheckpointError, DataError, DatasetError, TextError)
@@ -96,7 +95,7 @@ def _episodes(args: argparse.Namespace) -> list[int] | None:
 
 
 def _progress(args: argparse.Namespace) -> int:
-    from prowam_model.eval_progress import evaluate_progress
+    from prowam_model.progress.eval import evaluate_progress
 
     metrics = evaluate_progress(args.run_dir, args.dataset, args.out, _episodes(args), args.checkpoint)
     print(f"progress on held-out episodes {metrics['episodes']} ({metrics['checkpoint']})")
@@ -122,7 +121,7 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
 
 
 def _offline_wam(args: argparse.Namespace) -> int:
-    from prowam_model.eval_wam import evaluate_wam
+    from prowam_model.wam.eval import evaluate_wam
 
     if args.stride < 1:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
@@ -149,8 +148,8 @@ def _offline_wam(args: argparse.Namespace) -> int:
 
 def _closed_loop(args: argparse.Namespace) -> int:
     from prowam_env import EnvError
-    from prowam_model.eval_closed_loop import EnvSetupError, evaluate_closed_loop
-    from prowam_model.policy import PolicyError
+    from prowam_model.wam.closed_loop import EnvSetupError, evaluate_closed_loop
+    from prowam_model.wam.policy import PolicyError
 
     try:
         n = int(args.episodes) if args.episodes else 10

@@ -68,11 +68,11 @@ def run(args: argparse.Namespace) -> int:
     from prowam_data.fsutil import LockedError
     from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
-    from prowam_model.data import DataError
     from prowam_model.distributed import DistributedError, is_main
+    from prowam_model.episodes import DataError
+    from prowam_model.progress.train import TrainConfigError
     from prowam_model.text import TextError
-    from prowam_model.train_progress import TrainConfigError
-    from prowam_model.train_wam import WAMTrainConfigError
+    from prowam_model.wam.train import WAMTrainConfigError
 
     if args.stage == "wam" and args.progress is None:
         return fail("train --stage wam needs --progress STAGE1_RUN_DIR (a run of `prowam train --stage progress`)")
@@ -106,7 +106,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 
 def _train_progress(args: argparse.Namespace) -> tuple[Any, tuple[str, ...]]:
     """Stage 1: SS-DTPE alone."""
-    from prowam_model.train_progress import load_config, train_progress
+    from prowam_model.progress.train import load_config, train_progress
 
     model_cfg, train_cfg = load_config(args.config)
     train_cfg = dataclasses.replace(train_cfg, **_overrides(args))
@@ -117,7 +117,7 @@ def _train_progress(args: argparse.Namespace) -> tuple[Any, tuple[str, ...]]:
 
 def _train_wam(args: argparse.Namespace) -> tuple[Any, tuple[str, ...]]:
     """Stage 2: the joint WAM with HPIM on the frozen SS-DTPE of ``--progress``."""
-    from prowam_model.train_wam import load_wam_config, train_wam
+    from prowam_model.wam.train import load_wam_config, train_wam
 
     model_cfg, train_cfg = load_wam_config(args.config)
     train_cfg = dataclasses.replace(train_cfg, **_overrides(args))

@@ -8,19 +8,37 @@ key and the value.
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 import types
 import typing
 from pathlib import Path
 from typing import Any
 
 
-def check_keys(error: type[Exception], path: Path, where: str, table: dict[str, Any], allowed: set[str]) -> None:
+def _at(path: Path | None) -> str:
+    """The message prefix naming the file ("" for a config that is not read from one)."""
+    return f"{path}: " if path is not None else ""
+
+
+def check_keys(error: type[Exception], path: Path | None, where: str, table: dict[str, Any], allowed: set[str]) -> None:
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise error(
-            f"{path}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} in [{where}] "
+            f"{_at(path)}unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} in [{where}] "
             f"(allowed: {', '.join(sorted(allowed))})"
         )
+
+
+def read_toml(path: Path, error: type[Exception], tables: set[str]) -> dict[str, Any]:
+    """A TOML file whose top level may hold only ``tables``; unreadable or invalid files raise ``error``."""
+    try:
+        table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as err:
+        raise error(f"{path}: cannot read config ({err.strerror or err})") from err
+    except tomllib.TOMLDecodeError as err:
+        raise error(f"{path}: not valid TOML ({err})") from err
+    check_keys(error, Path(path), "top level", table, tables)
+    return table
 
 
 def _describe(kind: Any) -> str:
@@ -58,6 +76,8 @@ def _convert(kind: Any, value: Any) -> Any:
     origin = typing.get_origin(kind)
     args = typing.get_args(kind)
     if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:  # JSON null (TOML has none)
+            return None
         for arg in args:
             if arg is type(None):
                 continue
@@ -82,9 +102,10 @@ def _convert(kind: Any, value: Any) -> Any:
 
 
 def dataclass_from(
-    cls: type, table: dict[str, Any], where: str, path: Path, error: type[Exception], **fixed: Any
+    cls: type, table: dict[str, Any], where: str, path: Path | None, error: type[Exception], **fixed: Any
 ) -> Any:
-    """Build ``cls`` from a TOML table; ``fixed`` fields are given, not read."""
+    """Build ``cls`` from a TOML table; ``fixed`` fields are given, not read. A field whose type is
+    itself a config dataclass is read from the sub-table ``[where.field]``."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     check_keys(error, path, where, table, names - set(fixed))
@@ -92,19 +113,44 @@ def dataclass_from(
     for name in sorted(names - set(fixed)):
         if name not in table:
             continue
+        kind, value = hints[name], table[name]
+        if dataclasses.is_dataclass(kind) and isinstance(value, dict):
+            kwargs[name] = dataclass_from(kind, value, f"{where}.{name}", path, error)
+            continue
         try:
-            kwargs[name] = _convert(hints[name], table[name])
+            kwargs[name] = _convert(kind, value)
         except TypeError:
-            raise error(f"{path}: [{where}] {name} = {table[name]!r} should be {_describe(hints[name])}") from None
+            raise error(f"{_at(path)}[{where}] {name} = {value!r} should be {_describe(kind)}") from None
     try:
         return cls(**kwargs)
     except ValueError as err:  # __post_init__ validation
-        raise error(f"{path}: [{where}] {err}") from err
+        raise error(f"{_at(path)}[{where}] {err}") from err
 
 
-def typed(error: type[Exception], path: Path, where: str, key: str, value: Any, kind: Any) -> Any:
+def to_table(config: Any) -> dict[str, Any]:
+    """A config dataclass as plain values (nested configs as tables, tuples as lists), for JSON and TOML."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, tuple | list):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return plain(config)
+
+
+def from_table[T](cls: type[T], table: dict[str, Any], defaults: dict[str, Any] | None = None) -> T:
+    """Inverse of ``to_table`` (a run's saved config): unknown keys and wrong types raise ValueError
+    naming the class and the key. ``defaults`` fill keys that configs saved before a field existed lack."""
+    return dataclass_from(cls, {**(defaults or {}), **table}, cls.__name__, None, ValueError)
+
+
+def typed(error: type[Exception], path: Path | None, where: str, key: str, value: Any, kind: Any) -> Any:
     """One TOML value as ``kind`` (float accepts ints), or ``error`` naming file, table and key."""
     try:
         return _convert(kind, value)
     except TypeError:
-        raise error(f"{path}: [{where}] {key} = {value!r} should be {_describe(kind)}") from None
+        raise error(f"{_at(path)}[{where}] {key} = {value!r} should be {_describe(kind)}") from None

@@ -1,6 +1,5 @@
-"""prowam_model: the SS-DTPE progress encoder (stage 1) and, later, the joint WAM with HPIM.
-
-text.py (tokenizers, frozen text features), ss_dtpe.py (the encoder), losses.py (L_sem,
-L_ord, L_temp), data.py (episodes and truncated-backprop windows), train_progress.py,
-eval_progress.py, checkpoint.py (safetensors + JSON, never pickle).
+"""prowam_model: stage 1, the SS-DTPE progress encoder (``progress/``), and stage 2, the joint
+video-action WAM with HPIM (``wam/``); shared: ``text``, ``episodes``, ``checkpoint``,
+``distributed`` and ``training`` (the loop skeleton). Models live apart from their trainers:
+``progress/model.py`` and ``wam/model.py`` build and load; ``*/train.py`` train.
 """

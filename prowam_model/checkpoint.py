@@ -153,3 +153,21 @@ def load_training_state(ckpt: Path, optimizer: torch.optim.Optimizer) -> tuple[d
     load_rng_state(ts)
     extra = load_file(ts / "extra.safetensors")
     return json.loads((ts / "training_step.json").read_text()), extra
+
+
+LEROBOT_POLICY_TYPE = "prowam"  # the ``type`` of a LeRobot prowam policy config
+
+
+def lerobot_prowam_folder(path: Path) -> Path | None:
+    """The ``pretrained_model`` folder of a LeRobot prowam checkpoint at or under ``path``, else None."""
+    path = Path(path)
+    for folder in (path, path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
+        config = folder / "config.json"
+        if not config.is_file():
+            continue
+        try:
+            kind = json.loads(config.read_text()).get("type")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            return None
+        return folder.resolve() if kind == LEROBOT_POLICY_TYPE else None
+    return None

@@ -29,6 +29,7 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -167,6 +168,14 @@ class TextEncoder:
             out[i, : f.shape[0]] = f
             mask[i, : f.shape[0]] = True
         return out, mask
+
+
+def text_encoder_for(run_config: dict[str, Any]) -> TextEncoder:
+    """The text encoder a stage-1 run's config names, with the run's word vocabulary for ``learned``."""
+    enc = load_text_encoder(run_config["text_encoder"])
+    if enc.learned:
+        enc.vocab.update(run_config.get("text_vocab", {}))
+    return enc
 
 
 def load_text_encoder(name: str = DEFAULT_TOKENIZER) -> TextEncoder:

@@ -98,7 +98,7 @@ def _timed(out: Path, fn: Any, *args: Any, **kwargs: Any) -> Any:
 
 def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, out: Path) -> Path:
     from prowam_model.checkpoint import last_checkpoint
-    from prowam_model.train_wam import load_wam_config, train_wam
+    from prowam_model.wam.train import load_wam_config, train_wam
 
     model_cfg, train_cfg = load_wam_config(args.wam_config)
     train_cfg = dataclasses.replace(train_cfg, steps=steps, batch_size=batch, seed=args.train_seed)
@@ -189,7 +189,7 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> 
     from prowam_env.rollout import rollout
 
     if row in WAM_ROWS:
-        from prowam_model.policy import ProWAMPolicy
+        from prowam_model.wam.policy import ProWAMPolicy
 
         policy: Any = ProWAMPolicy.from_run(model, n_action_steps=args.n_action_steps, seed=args.seed)
         params = sum(p.numel() for p in policy.model.wam.parameters() if p.requires_grad)
@@ -251,7 +251,7 @@ def plot_losses(out: Path, names: list[str]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from prowam_model.train_wam import load_wam_config
+    from prowam_model.wam.train import load_wam_config
 
     names = [r for r in args.rows.split(",") if r]
     unknown = [r for r in names if r not in WAM_ROWS and r not in LEROBOT_ROWS]

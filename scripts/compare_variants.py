@@ -37,9 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     from prowam_model.checkpoint import last_checkpoint
-    from prowam_model.eval_closed_loop import evaluate_closed_loop
-    from prowam_model.eval_wam import evaluate_wam
-    from prowam_model.train_wam import load_wam_config, train_wam
+    from prowam_model.wam.closed_loop import evaluate_closed_loop
+    from prowam_model.wam.eval import evaluate_wam
+    from prowam_model.wam.train import load_wam_config, train_wam
 
     model_cfg, train_cfg = load_wam_config(args.config)
     if args.steps:

@@ -25,11 +25,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:
-    sys.path.insert(0, str(REPO))
     from prowam_env.world import fk_tcp, load_panda
-    from prowam_model.train_wam import cache_latents, load_wam_run, normalizers, prepare
-    from prowam_model.wam import WAMConfig
-    from prowam_model.wam_data import collate
+    from prowam_model.wam.data import cache_latents, collate, normalizers, prepare
+    from prowam_model.wam.joint_wam import WAMConfig
+    from prowam_model.wam.runs import load_wam_run
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="a stage-2 run (prowam train --stage wam)")

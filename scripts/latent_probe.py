@@ -81,10 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stride", type=int, default=2, help="every K-th frame before the grasp")
     args = p.parse_args(argv)
 
-    from prowam_model.data import load_episodes
-    from prowam_model.latents import PooledPixelLatents
-    from prowam_model.train_wam import load_wam_run
-    from prowam_model.wam import WAMConfig
+    from prowam_model.episodes import load_episodes
+    from prowam_model.wam.joint_wam import WAMConfig
+    from prowam_model.wam.latents import PooledPixelLatents
+    from prowam_model.wam.runs import load_wam_run
 
     config, model, _ = load_wam_run(args.run)
     cfg = WAMConfig.from_dict(config["model"])

@@ -45,9 +45,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from prowam_model.data import EpisodeData
-    from prowam_model.ss_dtpe import SSDTPEConfig
-    from prowam_model.train_progress import TrainConfig
+    from prowam_model.episodes import EpisodeData
+    from prowam_model.progress.ss_dtpe import SSDTPEConfig
+    from prowam_model.progress.train import TrainConfig
 
 os.environ.setdefault("TQDM_DISABLE", "1")
 
@@ -156,9 +156,11 @@ def run_fold(
     variants: tuple[str, ...] = tuple(VARIANTS),
 ) -> dict:
     """Train the variants (unless already trained in ``out``) and probe them on this split."""
-    from prowam_model.data import load_episodes
-    from prowam_model.eval_progress import _text_encoder, load_run, progress_metrics, rollout
-    from prowam_model.train_progress import task_text, train_progress
+    from prowam_model.episodes import load_episodes
+    from prowam_model.progress.eval import progress_metrics, rollout
+    from prowam_model.progress.model import load_progress_run, task_text
+    from prowam_model.progress.train import train_progress
+    from prowam_model.text import text_encoder_for
 
     counts: dict[str, tuple[int, int]] = {}
     spearman: dict[str, float] = {}
@@ -169,8 +171,8 @@ def run_fold(
         run = out / folder
         if not (run / "checkpoints" / "last").exists():
             train_progress(dataset, run, dataclasses.replace(model_cfg, **change), train_cfg)
-        config, model, _ = load_run(run)
-        text = task_text(_text_encoder(config), episodes, dataset)
+        config, model, _ = load_progress_run(run)
+        text = task_text(text_encoder_for(config), episodes, dataset)
         roll = {r.episode_index: r for r in rollout(model, episodes, text)}
         train_ids, val_ids = config["train_episodes"], config["val_episodes"]
         groups = np.concatenate([np.full(len(stages[e]), e) for e in train_ids])
@@ -205,9 +207,8 @@ def run_fold(
 
 
 def main() -> int:
-    sys.path.insert(0, str(REPO))
-    from prowam_model.data import load_episodes
-    from prowam_model.train_progress import load_config
+    from prowam_model.episodes import load_episodes
+    from prowam_model.progress.train import load_config
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)

@@ -6,11 +6,11 @@ import shutil
 from pathlib import Path
 
 from prowam_cli.main import main
-from prowam_model.flow import FlowConfig
-from prowam_model.hpim import HPIMConfig
-from prowam_model.ss_dtpe import SSDTPEConfig
-from prowam_model.train_progress import TrainConfig, train_progress
-from prowam_model.wam import WAMConfig
+from prowam_model.progress.ss_dtpe import SSDTPEConfig
+from prowam_model.progress.train import TrainConfig, train_progress
+from prowam_model.wam.flow import FlowConfig
+from prowam_model.wam.hpim import HPIMConfig
+from prowam_model.wam.joint_wam import WAMConfig
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_P = SSDTPEConfig.cpu_preset(

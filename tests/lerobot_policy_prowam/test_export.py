@@ -13,7 +13,8 @@ from lerobot_helpers import lerobot_eval
 from wam_helpers import TINY_W, tiny_stage1
 
 from prowam_cli.main import main
-from prowam_model.train_wam import WAMTrainConfig, load_wam_run, train_wam
+from prowam_model.wam.runs import load_wam_run
+from prowam_model.wam.train import WAMTrainConfig, train_wam
 
 pytestmark = pytest.mark.filterwarnings("ignore:CUDA is not available:UserWarning")
 

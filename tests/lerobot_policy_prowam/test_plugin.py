@@ -18,8 +18,8 @@ from torch.utils.data import default_collate
 from wam_helpers import TINY_W, tiny_stage1
 
 from prowam_cli.main import main
-from prowam_model.hpim import HPIMConfig
-from prowam_model.wam import WAMConfig
+from prowam_model.wam.hpim import HPIMConfig
+from prowam_model.wam.joint_wam import WAMConfig
 
 pytestmark = pytest.mark.filterwarnings("ignore:CUDA is not available:UserWarning")
 
@@ -43,7 +43,7 @@ TINY_W_ARGS = _changed("policy.wam", TINY_W.to_dict(), WAMConfig().to_dict())  #
 
 @pytest.fixture(scope="module")
 def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A gate- and prefix-labeled copy of the sample, and a tiny stage-1 run on it (as test_train_wam.py)."""
+    """A gate- and prefix-labeled copy of the sample, and a tiny stage-1 run on it (as the stage-2 tests)."""
     return tiny_stage1(sample_dataset, tmp_path_factory.mktemp("plugin"))
 
 
@@ -120,7 +120,7 @@ def test_lerobot_train_saves_a_checkpoint_that_prowam_eval_and_lerobot_open(
 
     from safetensors.torch import load_file
 
-    from prowam_model.train_wam import load_wam_run
+    from prowam_model.wam.runs import load_wam_run
 
     config, model, ckpt = load_wam_run(lerobot_run)  # the training output folder: its checkpoints/last
     assert ckpt == folder.resolve() and config["val_episodes"] == stage1_split
@@ -161,8 +161,7 @@ def test_plugin_batch_and_loss_equal_the_stage2_trainers(stage1: tuple[Path, Pat
 
     from lerobot_policy_prowam import ProWAMConfig
     from prowam_data.constants import GATE_TARGET, GATE_VALID
-    from prowam_model.train_wam import prepare
-    from prowam_model.wam_data import collate
+    from prowam_model.wam.data import collate, prepare
 
     root, progress = stage1
     cfg = ProWAMConfig(progress_checkpoint=str(progress), wam=TINY_W, device="cpu")
@@ -198,9 +197,9 @@ def test_fastwam_backbone_trains_and_acts_through_the_plugin(stage1: tuple[Path,
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from lerobot_policy_prowam import ProWAMConfig
-    from prowam_model.fastwam_backbone import FastWAMBackboneConfig
-    from prowam_model.fastwam_wam import FastJointWAM
-    from prowam_model.train_wam import load_wam_run
+    from prowam_model.wam.fastwam import FastJointWAM
+    from prowam_model.wam.fastwam_backbone import FastWAMBackboneConfig
+    from prowam_model.wam.runs import load_wam_run
 
     root, progress = stage1
     wam = WAMConfig(dim=16, heads=2, layers=3, action_horizon=4, future_frames=1, frame_stride=4,

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from prowam_model.data import EpisodeData
+from prowam_model.episodes import EpisodeData
 
 REPO = Path(__file__).resolve().parents[2]
 

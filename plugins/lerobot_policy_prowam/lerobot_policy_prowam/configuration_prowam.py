@@ -16,10 +16,10 @@ from typing import Any
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 
-from prowam_model.fastwam_backbone import FastWAMBackboneConfig
-from prowam_model.wam import WAMConfig
+from prowam_model.wam.fastwam_backbone import FastWAMBackboneConfig
+from prowam_model.wam.joint_wam import WAMConfig
 
-BACKBONES = ("small", "fastwam")  # the small MoT of prowam_model.wam / LeRobot's Fast-WAM with HPIM's bias
+BACKBONES = ("small", "fastwam")  # the small MoT of prowam_model.wam.joint_wam / LeRobot's Fast-WAM with HPIM's bias
 
 
 @PreTrainedConfig.register_subclass("prowam")

@@ -14,31 +14,24 @@ import json
 from pathlib import Path
 from typing import Any
 
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from lerobot.utils.feature_utils import dataset_to_policy_features
+from safetensors.torch import load_file
+
+from lerobot_policy_prowam.configuration_prowam import ProWAMConfig
+from lerobot_policy_prowam.modeling_prowam import ProWAMPolicy, loading_checkpoint
+from lerobot_policy_prowam.processor_prowam import make_prowam_pre_post_processors
 from prowam_data.constants import ACTION, OBS_STATE
-from prowam_model.checkpoint import CheckpointError, load_weights
-
-POLICY_TYPE = "prowam"
-
-
-def lerobot_prowam_folder(path: Path) -> Path | None:
-    """The ``pretrained_model`` folder of a LeRobot prowam checkpoint at or under ``path``, else None."""
-    path = Path(path)
-    for folder in (path, path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
-        config = folder / "config.json"
-        if not config.is_file():
-            continue
-        try:
-            kind = json.loads(config.read_text()).get("type")
-        except (OSError, json.JSONDecodeError, AttributeError):
-            return None
-        return folder.resolve() if kind == POLICY_TYPE else None
-    return None
+from prowam_model.checkpoint import CheckpointError, lerobot_prowam_folder, load_weights
+from prowam_model.wam.fastwam_backbone import FastWAMBackboneConfig
+from prowam_model.wam.joint_wam import WAMConfig
+from prowam_model.wam.model import load_wam_checkpoint
 
 
 def _normaliser(folder: Path) -> dict[str, dict[str, list[float]]]:
     """mean/std (std + the normaliser's eps, so that x -> (x - mean) / std is LeRobot's) of state and action."""
-    from safetensors.torch import load_file
-
     pipeline = folder / "policy_preprocessor.json"
     try:
         steps = json.loads(pipeline.read_text())["steps"]
@@ -59,10 +52,6 @@ def _normaliser(folder: Path) -> dict[str, dict[str, list[float]]]:
 
 def load_lerobot_prowam(folder: Path) -> tuple[dict[str, Any], Any, Path]:
     """(stage-2 config dict, ProWAM in eval mode, folder) of a LeRobot prowam ``pretrained_model`` folder."""
-    from lerobot.configs import PreTrainedConfig
-
-    from lerobot_policy_prowam.modeling_prowam import ProWAMPolicy, loading_checkpoint
-
     folder = Path(folder)
     try:
         cfg = PreTrainedConfig.from_pretrained(folder)
@@ -103,20 +92,10 @@ def export_prowam_run(run: Path, out: Path, checkpoint: Path | None = None) -> P
     (the frozen SS-DTPE and the WAM, the run's weights unchanged) and the pre/post-processors with
     the dataset's ``meta/stats.json`` statistics, which ``prowam train --stage wam`` normalised with.
     """
-    from lerobot.configs.types import FeatureType
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    from lerobot_policy_prowam.configuration_prowam import ProWAMConfig
-    from lerobot_policy_prowam.modeling_prowam import ProWAMPolicy, loading_checkpoint
-    from lerobot_policy_prowam.processor_prowam import make_prowam_pre_post_processors
-    from prowam_model.fastwam_backbone import FastWAMBackboneConfig
-    from prowam_model.train_wam import load_wam_run
-    from prowam_model.wam import WAMConfig
-
-    config, model, ckpt = load_wam_run(Path(run), checkpoint)
-    if config.get("format") == "lerobot":
-        raise CheckpointError(f"{run}: already a LeRobot prowam checkpoint ({ckpt})")
+    folder = lerobot_prowam_folder(Path(checkpoint) if checkpoint else Path(run))
+    if folder is not None:
+        raise CheckpointError(f"{run}: already a LeRobot prowam checkpoint ({folder})")
+    config, model, ckpt = load_wam_checkpoint(Path(run), checkpoint)
     dataset = Path(config["dataset"])
     try:
         meta = LeRobotDatasetMetadata("local/prowam_export", root=dataset)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextvars
 import copy
+import dataclasses
 import logging
 from collections import deque
 from collections.abc import Iterator
@@ -47,9 +48,13 @@ from torch import Tensor
 
 from lerobot_policy_prowam.configuration_prowam import ProWAMConfig
 from prowam_data.constants import ACTION, GATE_TARGET, GATE_VALID, OBS_STATE
-from prowam_model.train_progress import ProgressModel, TaskText, build_model
-from prowam_model.train_wam import ProWAM
-from prowam_model.wam import JointWAM, WAMBatch
+from prowam_data.labels.dataset_io import open_dataset
+from prowam_model.progress.model import ProgressModel, TaskText, build_progress_model, load_progress_run
+from prowam_model.text import text_encoder_for
+from prowam_model.wam.data import prepare, wam_frames
+from prowam_model.wam.joint_wam import WAMBatch
+from prowam_model.wam.latents import ConvAutoencoder, train_autoencoder
+from prowam_model.wam.model import ProWAM, build_wam
 
 logger = logging.getLogger(__name__)
 
@@ -67,23 +72,8 @@ def loading_checkpoint() -> Iterator[None]:
         _LOADING_CHECKPOINT.reset(token)
 
 
-def open_progress_checkpoint(path: str | Path) -> tuple[dict[str, Any], ProgressModel, Path]:
-    """A stage-1 run folder, one of its checkpoints, or a checkpoint's pretrained_model folder ->
-    (config, frozen SS-DTPE with its weights, checkpoint)."""
-    from prowam_model.eval_progress import load_run
-    from prowam_model.train_wam import load_progress_run
-
-    path = Path(path)
-    if path.name == "pretrained_model":
-        path = path.parent
-    if (path / "pretrained_model").is_dir():
-        return load_run(path.parent.parent, checkpoint=path)
-    return load_progress_run(path)
-
-
 def build_prowam_model(config: ProWAMConfig, progress: ProgressModel) -> ProWAM:
     """``ProWAM(progress, wam)`` with the backbone ``config.backbone`` (features already set)."""
-    pc = progress.encoder.cfg
     action_dim = int(config.action_feature.shape[0])
     state = config.robot_state_feature
     state_dim = int(state.shape[0]) if state is not None else 1
@@ -92,23 +82,8 @@ def build_prowam_model(config: ProWAMConfig, progress: ProgressModel) -> ProWAM:
             f"the SS-DTPE of {config.progress_checkpoint} reads {progress.encoder.action_dim} action dims, "
             f"the dataset's action has {action_dim}"
         )
-    kwargs = dict(
-        action_dim=action_dim,
-        state_dim=state_dim,
-        text_dim=pc.text_dim,
-        progress_dim=pc.hidden,
-        progress_tokens=pc.progress_tokens,
-    )
-    if config.backbone == "fastwam":
-        import dataclasses
-
-        from prowam_model.fastwam_wam import FastJointWAM
-
-        fastwam = dataclasses.replace(config.fastwam, device=str(config.device))
-        wam: torch.nn.Module = FastJointWAM(config.wam, fastwam, **kwargs)
-    else:
-        wam = JointWAM(config.wam, **kwargs)
-    return ProWAM(progress, wam)
+    fastwam = dataclasses.replace(config.fastwam, device=str(config.device)) if config.backbone == "fastwam" else None
+    return build_wam(config.wam, progress, action_dim, state_dim, fastwam)
 
 
 @dataclass
@@ -196,13 +171,13 @@ class ProWAMPolicy(PreTrainedPolicy):
         if _LOADING_CHECKPOINT.get():
             if config.progress_config is None:
                 raise ValueError("a prowam checkpoint's config.json lacks progress_config (the stage-1 config)")
-            return build_model(config.progress_config)  # weights follow from model.safetensors
+            return build_progress_model(config.progress_config)  # weights follow from model.safetensors
         if not config.progress_checkpoint:
             raise ValueError(
                 "policy.progress_checkpoint is required: the SS-DTPE stage-1 run "
                 "(prowam train DIR --stage progress --out RUN1)"
             )
-        p_config, progress, ckpt = open_progress_checkpoint(config.progress_checkpoint)
+        p_config, progress, ckpt = load_progress_run(config.progress_checkpoint)
         config.progress_config = p_config
         config.progress_checkpoint = str(Path(ckpt).resolve())
         return progress
@@ -267,9 +242,6 @@ class ProWAMPolicy(PreTrainedPolicy):
         return self._cache
 
     def _build_cache(self) -> FrameCache:
-        from prowam_data.labels.dataset_io import open_dataset
-        from prowam_model.train_wam import prepare
-
         if self.config.dataset_root is None:
             raise ValueError(
                 "policy 'prowam' needs the training dataset to compute Z_t: set --policy.dataset_root "
@@ -309,10 +281,6 @@ class ProWAMPolicy(PreTrainedPolicy):
     def _fit_latents(self, root: Path, data: Any, train_ids: list[int]) -> None:
         """wam.latent = "autoencoder": fit the frozen autoencoder once, on the stage-1 run's training episodes
         (a checkpoint already holds a fitted one)."""
-        from prowam_model.latents import ConvAutoencoder
-        from prowam_model.train_latents import train_autoencoder
-        from prowam_model.train_wam import wam_frames
-
         wam = self.model.wam
         latents = getattr(wam, "latents", None)
         if not isinstance(latents, ConvAutoencoder) or bool(latents.fitted):
@@ -384,9 +352,7 @@ class ProWAMPolicy(PreTrainedPolicy):
             feats, mask = known.batch(tasks)  # the stage-2 trainer's padded features
         else:
             if self._text_encoder is None:
-                from prowam_model.eval_progress import _text_encoder
-
-                self._text_encoder = _text_encoder(self.config.progress_config)
+                self._text_encoder = text_encoder_for(self.config.progress_config)
             for task in tasks:
                 if task not in self._text_features:
                     self._text_features[task] = self._text_encoder.encode(task).features

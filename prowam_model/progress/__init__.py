@@ -1,0 +1,1 @@
+"""Stage 1: SS-DTPE, its losses, windows, trainer and evaluator."""

@@ -1,0 +1,68 @@
+"""Closed-loop evaluation of a stage-2 run in a gymnasium environment (``prowam eval RUN --env NAME``).
+
+The environment is plain gymnasium: ``NAME`` is any registered id, or ``module:id`` to import
+the module that registers it first (gymnasium's own syntax), e.g. ``prowam/PickPlace-v0``
+(the sample task, registered by ``prowam_env``). Its observations must carry the run's camera
+key and ``observation.state``; ``env.unwrapped.task`` (or ``info["task"]``) is the instruction.
+Reports the success rate and the cumulative stage completion S_k over the episodes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from prowam_model.wam.policy import ProWAMPolicy
+
+
+class EnvSetupError(ValueError):
+    """An environment that cannot be made (unknown id, missing module); the message names it."""
+
+
+def make_env(name: str) -> Any:
+    import gymnasium as gym
+
+    import prowam_env  # noqa: F401 (registers prowam/PickPlace-v0)
+
+    try:
+        return gym.make(name)
+    except (gym.error.Error, ModuleNotFoundError, ImportError) as err:
+        raise EnvSetupError(f"--env {name}: cannot make this gymnasium environment ({err})") from err
+
+
+def evaluate_closed_loop(
+    run: Path,
+    env_name: str,
+    episodes: int,
+    seed: int = 0,
+    out: Path | None = None,
+    video: Path | None = None,
+    n_action_steps: int | None = None,
+    checkpoint: Path | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
+    from prowam_env.rollout import rollout
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1 for a closed-loop eval, got {episodes}")
+    policy = ProWAMPolicy.from_run(run, checkpoint, n_action_steps=n_action_steps, seed=seed)
+    env = make_env(env_name)
+    try:
+        result = rollout(env.unwrapped, policy, episodes, seed, video_path=video, progress=progress)
+    finally:
+        env.close()
+    metrics = {
+        "run": str(Path(run).resolve()),
+        "env": env_name,
+        "seed": seed,
+        "n_action_steps": policy.n_action_steps,
+        "variant": policy.cfg.variant,
+        **result.to_dict(),
+    }
+    out = Path(out) if out else Path(run) / "eval_closed_loop"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "closed_loop.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    metrics["out"] = str(out)
+    return metrics

@@ -1,0 +1,277 @@
+"""Stage-2 data: frames of a labeled LeRobot dataset with their chunks, futures, gate labels and Z_t.
+
+Each training row is one frame t of one episode: O_t, the future frames t + k * stride
+(k = 1..N_f), the action chunk a_t..a_{t+H_a-1}, the state, the instruction's token
+features, the gate label y^d with its validity, and the frozen SS-DTPE's Z_t and Z_{t-1}
+(computed once per episode from t = 0, exactly as online, and cached). Chunks and futures
+that run past an episode's end are padded with its last frame/action and masked out of the
+losses. State and action are normalised with the dataset's ``meta/stats.json``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from prowam_data.constants import ACTION, GATE_TARGET, GATE_VALID, OBS_STATE
+from prowam_model.episodes import DataError, EpisodeData, load_episodes
+from prowam_model.progress.model import ProgressModel, TaskText, task_text
+from prowam_model.text import text_encoder_for
+from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
+
+
+@dataclass
+class Normalizer:
+    """Mean/std normalisation of one feature (std floored at 1e-6), from ``meta/stats.json``."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return ((np.asarray(x, dtype=np.float32) - self.mean) / self.std).astype(np.float32)
+
+    def inverse(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, dtype=np.float32) * self.std + self.mean).astype(np.float32)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, list[float]]) -> Normalizer:
+        return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
+
+    @classmethod
+    def from_stats(cls, stats: dict[str, object]) -> Normalizer:
+        mean = np.asarray(stats["mean"], dtype=np.float32).reshape(-1)
+        std = np.maximum(np.asarray(stats["std"], dtype=np.float32).reshape(-1), 1e-6)
+        return cls(mean, std)
+
+
+@dataclass
+class WAMEpisode:
+    base: EpisodeData  # images, normalised a_{t-1}, task, ...
+    state: torch.Tensor  # (T, D_s) normalised
+    action: torch.Tensor  # (T, A) normalised a_t
+    gate_target: torch.Tensor  # (T,) y^d
+    gate_valid: torch.Tensor  # bool (T,)
+    z: torch.Tensor  # (T, P, D_p) Z_t of the frozen SS-DTPE
+    z_prev: torch.Tensor  # (T, P, D_p) Z_{t-1}; row 0 is Z_{-1}
+    latents: torch.Tensor | None = None  # (T, S, C) the WAM's frozen latents of every frame (attach_latents)
+
+    @property
+    def length(self) -> int:
+        return self.base.length
+
+
+@dataclass
+class WAMDataset:
+    episodes: list[WAMEpisode]
+    state_norm: Normalizer
+    action_norm: Normalizer
+    image_key: str
+
+
+def _column(table: object, key: str) -> np.ndarray:
+    values = np.asarray(table[key], dtype=np.float32)  # type: ignore[index]
+    return values.reshape(len(values), -1)
+
+
+@torch.no_grad()
+def progress_tokens(progress: ProgressModel, ep: EpisodeData, text: TaskText) -> tuple[torch.Tensor, torch.Tensor]:
+    """Z_t and Z_{t-1} (T, P, D) of one episode, the frozen SS-DTPE run from t = 0 one tick at a time."""
+    enc = progress.encoder
+    tokens, tmask = text.batch([ep.task])
+    tokens = progress.text(tokens)
+    state = enc.initial_state(1, torch.device("cpu"))
+    t = torch.arange(ep.length)
+    z, _ = enc(
+        ep.images[None].float() / 255.0,
+        ep.prev_action[None],
+        (t == 0)[None],
+        tokens,
+        tmask,
+        enc.cfg.normalise_time(t[None]),
+        state,
+    )  # (1, T, P, D)
+    z = z[0]
+    z_prev = torch.cat([enc.z_init.detach()[None], z[:-1]], dim=0)  # Z_{-1} at t = 0
+    return z, z_prev
+
+
+def load_wam_dataset(
+    root: Path, episodes: list[EpisodeData], image_key: str | None, progress: ProgressModel, text: TaskText
+) -> WAMDataset:
+    """``episodes`` (from ``data.load_episodes(root, ...)``) with the columns stage 2 needs and their cached Z_t."""
+    from prowam_data.labels.dataset_io import open_dataset
+
+    root = Path(root)
+    ds = open_dataset(root)
+    features = ds.meta.features
+    missing = [k for k in (GATE_TARGET, GATE_VALID, OBS_STATE) if k not in features]
+    if missing:
+        hint = " (run `prowam label-gates` first)" if GATE_TARGET in missing else ""
+        raise DataError(f"{root}: no {', '.join(missing)} feature{hint}")
+    cams = [k for k in ds.meta.video_keys if k.startswith("observation.images.")]
+    key = image_key or cams[0]
+    table = ds.hf_dataset.with_format(None)
+    ep_col = np.asarray(table["episode_index"])
+    state_norm = Normalizer.from_stats(ds.meta.stats[OBS_STATE])
+    action_norm = Normalizer.from_stats(ds.meta.stats[ACTION])
+    state = state_norm(_column(table, OBS_STATE))
+    action = action_norm(_column(table, ACTION))
+    gate_t = _column(table, GATE_TARGET)[:, 0]
+    gate_v = _column(table, GATE_VALID)[:, 0] > 0.5
+    for name, values in ((OBS_STATE, state), (ACTION, action), (GATE_TARGET, gate_t)):
+        if not np.isfinite(values).all():
+            raise DataError(f"{root}: {name} holds NaN or inf values")
+    out = []
+    for ep in episodes:
+        rows = np.flatnonzero(ep_col == ep.episode_index)
+        z, z_prev = progress_tokens(progress, ep, text)
+        out.append(
+            WAMEpisode(
+                base=ep,
+                state=torch.from_numpy(state[rows]),
+                action=torch.from_numpy(action[rows]),
+                gate_target=torch.from_numpy(gate_t[rows]),
+                gate_valid=torch.from_numpy(gate_v[rows]),
+                z=z,
+                z_prev=z_prev,
+            )
+        )
+    return WAMDataset(out, state_norm, action_norm, key)
+
+
+def collate(
+    episodes: list[WAMEpisode],
+    rows: list[tuple[int, int]],
+    cfg: WAMConfig,
+    text: TaskText,
+    progress: ProgressModel,
+    mean_length: float,
+) -> WAMBatch:
+    """A WAMBatch of the frames ``rows`` = [(episode position, t), ...]."""
+    b, h, nf = len(rows), cfg.action_horizon, cfg.future_frames
+    first = episodes[rows[0][0]]
+    img_shape = first.base.images.shape[1:]
+    image = torch.zeros(b, *img_shape, dtype=torch.uint8)
+    future = torch.zeros(b, nf, *img_shape, dtype=torch.uint8)
+    future_valid = torch.zeros(b, nf, dtype=torch.bool)
+    actions = torch.zeros(b, h, first.action.shape[1])
+    action_valid = torch.zeros(b, h, dtype=torch.bool)
+    state = torch.zeros(b, first.state.shape[1])
+    prev = torch.zeros(b, first.action.shape[1])
+    z = torch.zeros(b, *first.z.shape[1:])
+    z_prev = torch.zeros_like(z)
+    t_norm = torch.zeros(b)
+    gate_t = torch.zeros(b)
+    gate_v = torch.zeros(b, dtype=torch.bool)
+    cached = all(episodes[e].latents is not None for e, _ in rows)
+    latents = torch.zeros(b, 1 + nf, *first.latents.shape[1:]) if cached and first.latents is not None else None
+    tasks = []
+    for i, (e, t) in enumerate(rows):
+        ep = episodes[e]
+        last = ep.length - 1
+        image[i] = ep.base.images[t]
+        frames = [t] + [min(t + (k + 1) * cfg.frame_stride, last) for k in range(nf)]
+        for k in range(nf):
+            future[i, k] = ep.base.images[frames[k + 1]]
+            future_valid[i, k] = t + (k + 1) * cfg.frame_stride <= last
+        if latents is not None:
+            latents[i] = ep.latents[frames]  # type: ignore[index]
+        steps = torch.arange(t, t + h)
+        actions[i] = ep.action[steps.clamp(max=last)]
+        action_valid[i] = steps <= last
+        state[i] = ep.state[t]
+        prev[i] = ep.base.prev_action[t]
+        z[i], z_prev[i] = ep.z[t], ep.z_prev[t]
+        t_norm[i] = t / mean_length
+        gate_t[i], gate_v[i] = ep.gate_target[t], ep.gate_valid[t]
+        tasks.append(ep.base.task)
+    tokens, tmask = text.batch(tasks)
+    with torch.no_grad():
+        tokens = progress.text(tokens)
+    return WAMBatch(
+        image=image.float() / 255.0,
+        future_images=future.float() / 255.0,
+        future_valid=future_valid,
+        state=state,
+        text=tokens,
+        text_mask=tmask,
+        z=z,
+        z_prev=z_prev,
+        prev_action=prev,
+        t_norm=t_norm,
+        actions=actions,
+        action_valid=action_valid,
+        gate_target=gate_t,
+        gate_valid=gate_v,
+        latents=latents,
+    )
+
+
+@torch.no_grad()
+def attach_latents(episodes: list[WAMEpisode], frames: dict[int, torch.Tensor], encoder: Any, batch: int = 128) -> None:
+    """Encode every frame of ``episodes`` once with the frozen ``encoder`` (frames uint8 (T, 3, H, W) by
+    episode index) and keep the latents (T, S, C) in the episodes, so ``collate`` need not encode."""
+    for ep in episodes:
+        x = frames[ep.base.episode_index]
+        ep.latents = torch.cat(
+            [encoder.encode(x[s : s + batch].float()[:, None] / 255.0)[:, 0] for s in range(0, x.shape[0], batch)]
+        )  # (T, S, C)
+
+
+class FrameSampler:
+    """B frames per step drawn uniformly over all frames of the training episodes.
+
+    The draw of step s is a pure function of (seed, s), so a resumed run sees the same batches,
+    and a rank of a multi-process run can take its share of the same global batch.
+    """
+
+    def __init__(self, episodes: list[WAMEpisode], batch: int, seed: int) -> None:
+        self.index = [(e, t) for e, ep in enumerate(episodes) for t in range(ep.length)]
+        self.batch = batch
+        self.seed = seed
+
+    def at(self, step: int) -> list[tuple[int, int]]:
+        rng = np.random.default_rng([self.seed, step])
+        picks = rng.integers(0, len(self.index), size=self.batch)
+        return [self.index[i] for i in picks.tolist()]
+
+
+def prepare(dataset: Path, p_config: dict[str, Any], progress_model: ProgressModel) -> tuple[WAMDataset, TaskText]:
+    """The dataset with its cached Z_t and the task text, for the SS-DTPE of ``p_config`` (training and eval)."""
+    image_size = progress_model.encoder.cfg.image_size
+    image_key = p_config.get("image_key") or None
+    episodes = load_episodes(dataset, image_key, image_size)
+    text = task_text(text_encoder_for(p_config), episodes, dataset)
+    return load_wam_dataset(dataset, episodes, image_key, progress_model, text), text
+
+
+def wam_frames(
+    dataset: Path, episodes: list[WAMEpisode], image_key: str, image_size: tuple[int, int]
+) -> dict[int, torch.Tensor]:
+    """The frames (uint8 (T, 3, H, W)) of ``episodes`` at the WAM's ``image_size``, by episode index."""
+    if tuple(episodes[0].base.images.shape[-2:]) == tuple(image_size):  # the SS-DTPE's own frames
+        return {e.base.episode_index: e.base.images for e in episodes}
+    wanted = {e.base.episode_index for e in episodes}
+    return {
+        e.episode_index: e.images for e in load_episodes(dataset, image_key, image_size) if e.episode_index in wanted
+    }
+
+
+def cache_latents(dataset: Path, data: WAMDataset, episodes: list[WAMEpisode], wam: nn.Module) -> None:
+    """The frozen latents of every frame of ``episodes``, computed once (``WAMEpisode.latents``), when the
+    backbone is the small one (Fast-WAM encodes its pixel frames itself)."""
+    if isinstance(wam, JointWAM):
+        attach_latents(episodes, wam_frames(dataset, episodes, data.image_key, wam.cfg.image_size), wam.latents)
+
+
+def normalizers(config: dict[str, Any]) -> tuple[Normalizer, Normalizer]:
+    """(state, action) normalisers recorded in a stage-2 config."""
+    return Normalizer.from_dict(config["state_norm"]), Normalizer.from_dict(config["action_norm"])

@@ -1,0 +1,498 @@
+"""The joint video-action World Action Model with HPIM (paper Sec. 3.1 and 4.3), small backbone.
+
+Future video latents come from a frozen encoder behind ``LatentEncoder`` (``prowam_model.wam.latents``; default:
+a small convolutional autoencoder fitted on the training frames, then frozen; the paper's is the
+frozen Wan2.2 VAE); both streams are trained by
+rectified flow matching (``flow.py``) in one Mixture-of-Transformers (``mot.py``); HPIM
+(``hpim.py``) turns the frozen SS-DTPE progress tokens into an additive bias on the
+action-query -> future-key logits. Variants (``WAMConfig.variant``):
+
+- ``prowam``: joint mask + progress tokens in the context + HPIM modulation (``progress_routing =
+  "hpim"`` keeps Z_t out of the context, the paper's routing: progress only through HPIM);
+- ``no_hpim``: the paper's "SS-DTPE only" (progress tokens in the context, no modulation);
+- ``action_only``: as ``no_hpim`` with the action -> future pathway cut (L_vid kept);
+- ``joint``: the plain joint WAM (no progress at all).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from prowam_data.tomlconfig import from_table, to_table
+from prowam_model.wam.flow import FlowConfig, MaskedMean, RectifiedFlow, local_masked_mean, squared_error
+from prowam_model.wam.hpim import HPIM, HPIMConfig, modulation_bias
+from prowam_model.wam.keypoints import SpatialSoftmaxKeypoints
+from prowam_model.wam.latents import (
+    LATENTS,
+    AutoencoderConfig,
+    ConvAutoencoder,
+    LatentEncoder,
+    PooledPixelLatents,
+    sincos_2d,
+)
+from prowam_model.wam.mot import Layout, MoT, joint_mask
+
+VARIANTS = ("prowam", "no_hpim", "action_only", "joint")
+PROGRESS_SOURCES = ("ss_dtpe", "stateless", "time_only")
+SPATIAL_POS = ("sincos", "learned")
+PROGRESS_ROUTINGS = ("hpim", "hpim+context")
+
+
+@dataclass
+class WAMConfig:
+    """Every hyper-parameter of the small joint WAM; defaults are the CPU preset."""
+
+    dim: int = 128  # width of both experts' tokens
+    heads: int = 4  # heads of the shared attention
+    ffn_mult: int = 2  # expert FFN inner width = ffn_mult * dim
+    layers: int = 4  # N_blk (>= 3, else the HPIM schedule is delta everywhere)
+    action_horizon: int = 16  # H_a (paper: 32)
+    future_frames: int = 2  # future latent frames (paper: 2, i.e. F1:F2 after the Wan VAE)
+    frame_stride: int = 8  # dataset frames between latent frames (paper: 4 pixel frames x 4x VAE time stride)
+    image_size: tuple[int, int] = (64, 64)  # (H, W) of O_t
+    latent: str = "autoencoder"  # frozen video-latent encoder, one of LATENTS (paper: the frozen Wan2.2 VAE)
+    autoencoder: AutoencoderConfig = field(default_factory=AutoencoderConfig)  # latent = "autoencoder"
+    latent_resolution: int = 16  # pooled_pixels: images are average-pooled to this many pixels per side
+    latent_patch: int = 4  # pooled_pixels: patch side on the pooled image -> (res / patch)^2 tokens per frame
+    spatial_pos: str = "sincos"  # position of a latent token in its frame: fixed 2D "sincos" (DiT's) | "learned"
+    keypoints: int = 0  # K spatial-softmax keypoints of O_t's latent cells as extra context tokens (not in the paper)
+    keypoint_width: int = 32  # channels of the keypoint convolution (and features per keypoint)
+    variant: str = "prowam"  # one of VARIANTS
+    progress_source: str = "ss_dtpe"  # one of PROGRESS_SOURCES ("no SS-DTPE" = stateless; "time-only")
+    # prowam variant: where Z_t reaches the WAM. "hpim" (the paper): only through HPIM's gate and relevance;
+    # "hpim+context": also as progress tokens in the shared context (the earlier default here)
+    progress_routing: str = "hpim+context"
+    use_state: bool = True  # a proprioception token in the context (never into the gate)
+    lambda_vid: float = 1.0  # weight of L_vid (eq:wam_loss uses 1)
+    mean_episode_length: float = 100.0  # training set's mean length in frames ("time_only"; set by the trainer)
+    hpim: HPIMConfig = field(default_factory=HPIMConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.hpim, dict):
+            self.hpim = HPIMConfig.from_dict(self.hpim)
+        if isinstance(self.flow, dict):
+            self.flow = FlowConfig(**self.flow)
+        if isinstance(self.autoencoder, dict):
+            self.autoencoder = AutoencoderConfig(**self.autoencoder)
+        self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
+        for name in ("dim", "heads", "ffn_mult", "layers", "action_horizon", "future_frames", "frame_stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"wam.{name} must be >= 1, got {getattr(self, name)}")
+        if self.keypoints < 0 or self.keypoint_width < 1:
+            raise ValueError(
+                f"wam.keypoints must be >= 0 and wam.keypoint_width >= 1, got {self.keypoints}, {self.keypoint_width}"
+            )
+        if self.dim % self.heads:
+            raise ValueError(f"wam.dim ({self.dim}) must be divisible by wam.heads ({self.heads})")
+        if self.progress_routing not in PROGRESS_ROUTINGS:
+            raise ValueError(f"wam.progress_routing must be one of {PROGRESS_ROUTINGS}, got {self.progress_routing!r}")
+        if self.spatial_pos not in SPATIAL_POS:
+            raise ValueError(f"wam.spatial_pos must be one of {SPATIAL_POS}, got {self.spatial_pos!r}")
+        if self.spatial_pos == "sincos" and self.dim % 4:
+            raise ValueError(f"wam.spatial_pos = 'sincos' needs wam.dim divisible by 4, got {self.dim}")
+        for name, allowed in (("variant", VARIANTS), ("progress_source", PROGRESS_SOURCES), ("latent", LATENTS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"wam.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.latent == "autoencoder":
+            self.autoencoder.cells(self.image_size)  # raises when cells and tokens do not tile the image
+        else:
+            if self.latent_resolution % self.latent_patch:
+                raise ValueError(
+                    f"wam.latent_resolution ({self.latent_resolution}) must be divisible by "
+                    f"wam.latent_patch ({self.latent_patch})"
+                )
+            for axis, size in zip("HW", self.image_size, strict=True):
+                if size % self.latent_resolution:
+                    raise ValueError(
+                        f"wam.image_size {axis}={size} must be divisible by "
+                        f"wam.latent_resolution ({self.latent_resolution})"
+                    )
+
+    @property
+    def uses_progress(self) -> bool:
+        return self.variant != "joint"
+
+    @property
+    def uses_hpim(self) -> bool:
+        return self.variant == "prowam"
+
+    @property
+    def progress_in_context(self) -> bool:
+        """Progress tokens in the shared context: every progress variant but prowam with routing "hpim"."""
+        return self.uses_progress and not (self.uses_hpim and self.progress_routing == "hpim")
+
+    @property
+    def action_sees_future(self) -> bool:
+        return self.variant != "action_only"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict (tuples become lists; nested configs become dicts)."""
+        return to_table(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> WAMConfig:
+        """Inverse of ``to_dict``; unknown keys and wrong types are an error."""
+        return from_table(cls, data, defaults={"spatial_pos": "learned"})  # saved before the switch: learned
+
+
+def make_latent_encoder(cfg: WAMConfig) -> LatentEncoder:
+    """The frozen latent encoder of ``cfg.latent`` (an autoencoder is built untrained: the trainer fits or loads it)."""
+    if cfg.latent == "autoencoder":
+        with torch.random.fork_rng(devices=[]):  # weights come from training or a checkpoint, not from this draw
+            return ConvAutoencoder(cfg.autoencoder, cfg.image_size).freeze()
+    return PooledPixelLatents(cfg.latent_resolution, cfg.latent_patch)
+
+
+@dataclass
+class WAMBatch:
+    """One frame per row; everything normalised (state and action with the dataset's stats)."""
+
+    image: Tensor  # (B, 3, H, W) O_t in [0, 1]
+    future_images: Tensor  # (B, N_f, 3, H, W) frames t + k * stride, k = 1..N_f (padded past the end)
+    future_valid: Tensor  # bool (B, N_f)
+    state: Tensor  # (B, D_s)
+    text: Tensor  # (B, M, D_t) token features c_i
+    text_mask: Tensor  # bool (B, M)
+    z: Tensor  # (B, P, D_p) Z_t from the frozen SS-DTPE
+    z_prev: Tensor  # (B, P, D_p) Z_{t-1} (Z_{-1} at t = 0)
+    prev_action: Tensor  # (B, A) a_{t-1} (zeros at t = 0)
+    t_norm: Tensor  # (B,) t / mean training episode length
+    actions: Tensor  # (B, H_a, A) a_t .. a_{t+H_a-1}
+    action_valid: Tensor  # bool (B, H_a)
+    gate_target: Tensor  # (B,) y^d
+    gate_valid: Tensor  # bool (B,)
+    # (B, 1 + N_f, S, C) frozen latents of O_t and its futures, when precomputed (stage 2 caches them
+    # per episode); None: the WAM encodes ``image`` and ``future_images`` itself
+    latents: Tensor | None = None
+
+    def to(self, device: torch.device, dtype: torch.dtype | None = None) -> WAMBatch:
+        """On ``device``; floating tensors also cast to ``dtype`` when given."""
+
+        def move(x: Tensor | None) -> Tensor | None:
+            if x is None:
+                return None
+            return x.to(device, dtype) if dtype is not None and x.is_floating_point() else x.to(device)
+
+        return WAMBatch(**{f.name: move(getattr(self, f.name)) for f in fields(self)})
+
+
+@dataclass
+class FlowNoise:
+    """Flow times (B,) and Gaussian noise of both streams for one training batch."""
+
+    sigma_v: Tensor  # (B,)
+    sigma_a: Tensor  # (B,)
+    eps_v: Tensor  # (B, F, C)
+    eps_a: Tensor  # (B, H_a, A)
+
+    def rows(self, index: slice) -> FlowNoise:
+        return FlowNoise(self.sigma_v[index], self.sigma_a[index], self.eps_v[index], self.eps_a[index])
+
+    def to(self, dtype: torch.dtype) -> FlowNoise:
+        return FlowNoise(self.sigma_v.to(dtype), self.sigma_a.to(dtype), self.eps_v.to(dtype), self.eps_a.to(dtype))
+
+
+@dataclass
+class WAMOutput:
+    loss: Tensor
+    parts: dict[str, Tensor]  # act, vid, gate (detached copies for logging are the caller's)
+    gate: Tensor  # d_t (B,)
+    gate_logit: Tensor | None
+
+
+class StatelessProgress(nn.Module):
+    """The "no SS-DTPE" ablation: P tokens from the stateless context (O_t, a_{t-1}, L)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, text_dim: int, tokens: int, dim: int) -> None:
+        super().__init__()
+        self.tokens, self.dim = tokens, dim
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim + action_dim + text_dim, dim), nn.GELU(), nn.Linear(dim, tokens * dim)
+        )
+
+    def forward(self, obs: Tensor, prev_action: Tensor, text: Tensor, text_mask: Tensor) -> Tensor:
+        m = text_mask.to(text.dtype).unsqueeze(-1)
+        text_mean = (text * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, D_t)
+        x = torch.cat([obs.mean(1), prev_action, text_mean], dim=-1)
+        return self.net(x).reshape(-1, self.tokens, self.dim)  # (B, P, D_p)
+
+
+class TimeProgress(nn.Module):
+    """The "time-only" progress source: P tokens from an embedding of t / mean episode length."""
+
+    def __init__(self, tokens: int, dim: int) -> None:
+        super().__init__()
+        self.tokens, self.dim = tokens, dim
+        self.net = nn.Sequential(nn.Linear(16, dim), nn.GELU(), nn.Linear(dim, tokens * dim))
+        self.register_buffer("freqs", torch.logspace(0, 2, 8), persistent=False)
+
+    def forward(self, t_norm: Tensor) -> Tensor:
+        args = t_norm[:, None] * self.freqs  # (B, 8)
+        return self.net(torch.cat([torch.sin(args), torch.cos(args)], -1)).reshape(-1, self.tokens, self.dim)
+
+
+class JointWAM(nn.Module):
+    """Joint video-action WAM with HPIM modulation.
+
+    ::
+
+        text c_i --Linear--+                          noisy future latents (F = N_f x S) --Linear + pos
+        state ----Linear---+--> context (C tokens)                 |
+        Z_t -----Linear----+    [video expert, sigma = 0]    [video expert, sigma_v]
+        O_t latents -Linear+                 \\                 /
+                                              [ MoT x N_blk: per-expert adaLN/QKV/out/FFN,
+        noisy actions (H_a) --Linear + pos -->  ONE softmax over all keys, joint mask,
+                     [action expert, sigma_a]   + log(beta^l + eps) on action -> future logits ]
+                                                  |                         |
+                                          video head -> v_vid         action head -> v_act
+        HPIM: d_t from G_t = [phi_o(O_t latents); phi_L(c); Z_t; Z_t - Z_{t-1}] once per frame;
+              omega^l from the layer's future hidden states and Z_t.
+    """
+
+    def __init__(
+        self, cfg: WAMConfig, action_dim: int, state_dim: int, text_dim: int, progress_dim: int, progress_tokens: int
+    ) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.action_dim, self.state_dim, self.text_dim = action_dim, state_dim, text_dim
+        self.progress_dim, self.progress_tokens = progress_dim, progress_tokens
+        self.latents = make_latent_encoder(cfg)
+        s, c, d = self.latents.tokens_per_frame, self.latents.channels, cfg.dim
+        self.tokens_per_frame = s
+        self.latent_in = nn.Linear(c, d)
+        self.frame_pos = nn.Parameter(torch.randn(1 + cfg.future_frames, 1, d) * 0.02)  # frame 0 = current
+        if cfg.spatial_pos == "sincos":  # fixed, so a cube where no training cube was still gets its position
+            self.register_buffer("spatial_pos", sincos_2d(*self.latents.token_grid, d)[None], persistent=False)
+        else:
+            self.spatial_pos = nn.Parameter(torch.randn(1, s, d) * 0.02)
+        self.text_in = nn.Linear(text_dim, d)
+        self.state_in = nn.Linear(state_dim, d) if cfg.use_state else None
+        self.progress_in = nn.Linear(progress_dim, d) if cfg.progress_in_context else None
+        self.keypoint_net = (
+            SpatialSoftmaxKeypoints(self.latents.cell_channels, cfg.keypoints, cfg.keypoint_width)
+            if cfg.keypoints
+            else None
+        )
+        self.keypoint_in = nn.Linear(2 + cfg.keypoint_width, d) if cfg.keypoints else None
+        self.keypoint_id = nn.Parameter(torch.randn(cfg.keypoints, d) * 0.02) if cfg.keypoints else None
+        self.action_in = nn.Linear(action_dim, d)
+        self.action_pos = nn.Parameter(torch.randn(cfg.action_horizon, d) * 0.02)
+        self.mot = MoT(d, cfg.heads, cfg.ffn_mult, cfg.layers)
+        self.video_head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, c))
+        self.action_head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, action_dim))
+        self.hpim = HPIM(cfg.hpim, cfg.layers, d, c, text_dim, progress_dim) if cfg.uses_hpim else None
+        self.stateless = (
+            StatelessProgress(c, action_dim, text_dim, progress_tokens, progress_dim)
+            if cfg.uses_progress and cfg.progress_source == "stateless"
+            else None
+        )
+        self.time_progress = (
+            TimeProgress(progress_tokens, progress_dim)
+            if cfg.uses_progress and cfg.progress_source == "time_only"
+            else None
+        )
+        self.flow = RectifiedFlow(cfg.flow)
+
+    # -- pieces -------------------------------------------------------------------------------
+
+    def frame_latents(self, batch: WAMBatch) -> Tensor:
+        """Latents (B, 1 + N_f, S, C) of O_t and its futures: the batch's cached ones, else encoded (frozen)."""
+        if batch.latents is not None:
+            return batch.latents
+        with torch.no_grad():
+            return self.latents.encode(torch.cat([batch.image[:, None], batch.future_images], dim=1))
+
+    def progress(self, batch: WAMBatch, cur_latents: Tensor) -> tuple[Tensor, Tensor]:
+        """(Z_t, Z_{t-1}) from the configured progress source."""
+        if self.stateless is not None:
+            z = self.stateless(cur_latents, batch.prev_action, batch.text, batch.text_mask)
+            return z, z  # stateless: no history, Delta Z = 0
+        if self.time_progress is not None:
+            z = self.time_progress(batch.t_norm)
+            z_prev = self.time_progress((batch.t_norm - 1.0 / self.cfg.mean_episode_length).clamp(min=0.0))
+            return z, z_prev
+        return batch.z, batch.z_prev
+
+    def layout(self, text_len: int) -> Layout:
+        cfg = self.cfg
+        s = self.tokens_per_frame
+        context = (
+            text_len
+            + (1 if cfg.use_state else 0)
+            + (self.progress_tokens if cfg.progress_in_context else 0)
+            + cfg.keypoints
+            + s
+        )
+        return Layout(context=context, current=s, future=cfg.future_frames * s, action=cfg.action_horizon)
+
+    def allowed(self, layout: Layout, text_mask: Tensor) -> Tensor:
+        """Per-row boolean mask (B, L, L): the joint mask minus padded text keys."""
+        m = joint_mask(layout, self.cfg.action_sees_future, text_mask.device)  # (L, L)
+        keys = torch.ones(text_mask.shape[0], layout.total, dtype=torch.bool, device=text_mask.device)
+        keys[:, : text_mask.shape[1]] = text_mask.bool()
+        return m[None] & keys[:, None, :]  # (B, L, L)
+
+    def context_tokens(self, batch: WAMBatch, cur_latents: Tensor, z: Tensor) -> Tensor:
+        parts = [self.text_in(batch.text)]  # (B, M, D)
+        if self.state_in is not None:
+            parts.append(self.state_in(batch.state)[:, None])  # (B, 1, D)
+        if self.progress_in is not None:
+            parts.append(self.progress_in(z))  # (B, P, D)
+        if self.keypoint_net is not None and self.keypoint_in is not None:
+            keypoints = self.keypoint_net(self.latents.token_cells(cur_latents))  # (B, K, 2 + W)
+            parts.append(self.keypoint_in(keypoints) + self.keypoint_id)  # (B, K, D)
+        parts.append(self.latent_in(cur_latents) + self.frame_pos[0] + self.spatial_pos)  # (B, S, D)
+        return torch.cat(parts, dim=1)  # (B, C, D)
+
+    def gate(self, batch: WAMBatch, cur_latents: Tensor, z: Tensor, z_prev: Tensor) -> tuple[Tensor, Tensor | None]:
+        """d_t (B,) and its logit (None when fixed or without HPIM); once per frame."""
+        if self.hpim is None:
+            return torch.zeros(z.shape[0], device=z.device), None
+        logit = self.hpim.gate_logit(cur_latents, batch.text, batch.text_mask, z, z_prev)
+        return self.hpim.gate_from_logit(logit, z.shape[0], z.device), logit
+
+    def velocities(
+        self,
+        context: Tensor,
+        noisy_future: Tensor,
+        noisy_actions: Tensor,
+        sigma_v: Tensor,
+        sigma_a: Tensor,
+        layout: Layout,
+        allowed: Tensor,
+        z: Tensor,
+        d: Tensor,
+        return_weights: bool = False,
+        record: dict[str, list[Tensor]] | None = None,
+    ) -> tuple[Tensor, Tensor, list[Tensor]]:
+        """One network evaluation: noisy future latents (B, F, C) and actions (B, H_a, A) -> velocities."""
+        b, s, nf = context.shape[0], self.tokens_per_frame, self.cfg.future_frames
+        fut = self.latent_in(noisy_future).reshape(b, nf, s, -1) + self.frame_pos[1:] + self.spatial_pos
+        h_video = torch.cat([context, fut.reshape(b, nf * s, -1)], dim=1)  # (B, C + F, D)
+        h_action = self.action_in(noisy_actions) + self.action_pos  # (B, H_a, D)
+        sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future
+        hpim, cfg = self.hpim, self.cfg.hpim
+
+        def bias_fn(layer: int, h_future: Tensor) -> Tensor:
+            if hpim is None:
+                return modulation_bias(allowed, None, layout.action_rows, layout.future_cols)
+            omega = hpim.omega(layer, h_future, z)  # (B, F)
+            if record is not None:
+                record.setdefault("omega", []).append(omega.detach())
+            log_beta = torch.log(hpim.beta(layer, omega, d) + cfg.eps)  # (B, F)
+            log_eta = torch.log(hpim.eta[layer] + cfg.eps).expand(b)
+            return modulation_bias(
+                allowed, log_beta, layout.action_rows, layout.future_cols, layout.current_cols, cfg.path, log_eta
+            )
+
+        h_video, h_action, weights = self.mot(h_video, h_action, sig_v, sigma_a, layout, bias_fn, return_weights)
+        v_vid = self.video_head(h_video[:, layout.future_cols])  # (B, F, C)
+        v_act = self.action_head(h_action)  # (B, H_a, A)
+        return v_vid, v_act, weights
+
+    # -- training -----------------------------------------------------------------------------
+
+    def draw_noise(self, batch: int, action_dim: int, device: torch.device, generator: torch.Generator | None = None):
+        """Flow times and noise of ``batch`` rows (a trainer draws the global batch's and slices it per rank)."""
+        f = self.cfg.future_frames * self.tokens_per_frame
+        return FlowNoise(
+            sigma_v=self.flow.sample_sigma(batch, device, generator),
+            sigma_a=self.flow.sample_sigma(batch, device, generator),
+            eps_v=torch.randn(batch, f, self.latents.channels, device=device, generator=generator),
+            eps_a=torch.randn(batch, self.cfg.action_horizon, action_dim, device=device, generator=generator),
+        )
+
+    def forward(
+        self,
+        batch: WAMBatch,
+        generator: torch.Generator | None = None,
+        noise: FlowNoise | None = None,
+        masked_mean: MaskedMean = local_masked_mean,
+    ) -> WAMOutput:
+        """L_act + lambda_vid L_vid + lambda_gate L_gate on one batch of frames.
+
+        ``noise`` (default: drawn from ``generator``) fixes the flow times and noise;
+        ``masked_mean(values, keep)`` averages every loss over the kept frames (a trainer on
+        several processes passes the global-batch mean).
+        """
+        b, dev = batch.image.shape[0], batch.image.device
+        frames = self.frame_latents(batch)  # (B, 1 + N_f, S, C)
+        cur = frames[:, 0]  # (B, S, C)
+        fut = frames[:, 1:].reshape(b, -1, frames.shape[-1])  # (B, F, C)
+        fut_valid = batch.future_valid[:, :, None].expand(-1, -1, self.tokens_per_frame).reshape(b, -1)  # (B, F)
+        z, z_prev = self.progress(batch, cur)
+        d, logit = self.gate(batch, cur, z, z_prev)
+        layout = self.layout(batch.text.shape[1])
+        allowed = self.allowed(layout, batch.text_mask)
+        context = self.context_tokens(batch, cur, z)
+
+        noise = noise or self.draw_noise(b, batch.actions.shape[-1], dev, generator)
+        sigma_v, sigma_a, eps_v, eps_a = noise.sigma_v, noise.sigma_a, noise.eps_v, noise.eps_a
+        noisy_v = self.flow.noise(fut, eps_v, sigma_v)
+        noisy_a = self.flow.noise(batch.actions, eps_a, sigma_a)
+        v_vid, v_act, _ = self.velocities(context, noisy_v, noisy_a, sigma_v, sigma_a, layout, allowed, z, d)
+        parts = {
+            "act": masked_mean(squared_error(v_act, self.flow.target(batch.actions, eps_a)), batch.action_valid),
+            "vid": masked_mean(squared_error(v_vid, self.flow.target(fut, eps_v)), fut_valid),
+        }
+        return wam_objective(self.cfg, parts, d, logit, batch, masked_mean)
+
+    # -- sampling -----------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def sample(
+        self, batch: WAMBatch, generator: torch.Generator | None = None, record: dict[str, list[Tensor]] | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Euler sampling of both streams from noise: actions (B, H_a, A), future latents (B, F, C), d_t (B,).
+
+        ``record``, if given, collects omega of every layer and step (``record["omega"]``).
+        """
+        b, dev = batch.image.shape[0], batch.image.device
+        cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
+        z, z_prev = self.progress(batch, cur)  # cur: (B, S, C)
+        d, _ = self.gate(batch, cur, z, z_prev)  # once per frame, shared by every Euler step
+        layout = self.layout(batch.text.shape[1])
+        allowed = self.allowed(layout, batch.text_mask)
+        context = self.context_tokens(batch, cur, z)
+        x_v = torch.randn(b, layout.future, self.latents.channels, device=dev, generator=generator)
+        x_a = torch.randn(b, self.cfg.action_horizon, self.action_dim, device=dev, generator=generator)
+        sigmas, deltas = self.flow.grid(dev)
+        for sigma, delta in zip(sigmas, deltas, strict=True):
+            s = sigma.expand(b)
+            v_vid, v_act, _ = self.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, record=record)
+            x_v = self.flow.step(x_v, v_vid, delta)
+            x_a = self.flow.step(x_a, v_act, delta)
+        return x_a, x_v, d
+
+
+def wam_objective(
+    cfg: WAMConfig,
+    parts: dict[str, Tensor],
+    d: Tensor,
+    logit: Tensor | None,
+    batch: WAMBatch,
+    masked_mean: MaskedMean = local_masked_mean,
+) -> WAMOutput:
+    """L_act + lambda_vid L_vid (+ lambda_gate L_gate on valid frames) (eq:hpim_training_objective).
+
+    ``parts`` holds "act" and "vid"; "gate" is added when the gate is learned (``logit``), and enters
+    the loss unless gate supervision is switched off.
+    """
+    loss = parts["act"] + cfg.lambda_vid * parts["vid"]
+    if logit is not None:
+        parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid, masked_mean)
+        if cfg.hpim.gate_supervision:
+            loss = loss + cfg.hpim.lambda_gate * parts["gate"]
+    return WAMOutput(loss=loss, parts=parts, gate=d, gate_logit=logit)
+
+
+def gate_loss(logit: Tensor, target: Tensor, valid: Tensor, masked_mean: MaskedMean = local_masked_mean) -> Tensor:
+    """L_gate: binary cross-entropy of d_t = sigmoid(logit) against y^d over valid frames only (eq:hpim_gate_loss)."""
+    bce = F.binary_cross_entropy_with_logits(logit, target.to(logit.dtype), reduction="none")  # (B,)
+    return masked_mean(bce, valid)

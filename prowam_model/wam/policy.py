@@ -1,0 +1,153 @@
+"""Online ProWAM: ``reset()``, then ``act(observation, instruction)`` once per control tick.
+
+As the paper's "Online Inference": at the start of an episode the SS-DTPE progress memory is
+reset and the start-action token is used; at every tick SS-DTPE is updated from the current
+observation, the previously executed action and the instruction; every ``n_action_steps``
+ticks the WAM (with HPIM on the fresh Z_t) samples a new action chunk. ``act`` returns the
+remaining chunk (k, A) in dataset units; its row 0 is the action to execute now, and that row
+is what the next tick feeds back to SS-DTPE as a_{t-1}.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from prowam_data.constants import OBS_STATE
+from prowam_model.progress.ss_dtpe import ProgressState
+from prowam_model.text import text_encoder_for
+from prowam_model.wam.data import normalizers
+from prowam_model.wam.joint_wam import WAMBatch, WAMConfig
+from prowam_model.wam.model import ProWAM
+from prowam_model.wam.runs import load_wam_run
+
+
+class PolicyError(ValueError):
+    """An observation the policy cannot use (missing key, wrong shape); the message names it."""
+
+
+class ProWAMPolicy:
+    """A stage-2 run as an online policy (CPU or GPU, one environment at a time)."""
+
+    def __init__(
+        self,
+        model: ProWAM,
+        config: dict[str, Any],
+        n_action_steps: int | None = None,
+        device: str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        self.model = model.to(device).eval()
+        self.config = config
+        self.cfg = WAMConfig.from_dict(config["model"])
+        self.device = torch.device(device)
+        self.n_action_steps = int(n_action_steps or max(1, self.cfg.action_horizon // 2))
+        if not 1 <= self.n_action_steps <= self.cfg.action_horizon:
+            raise ValueError(f"n_action_steps {self.n_action_steps} must be in [1, H_a = {self.cfg.action_horizon}]")
+        self.state_norm, self.action_norm = normalizers(config)
+        self.image_key = str(config["image_key"])
+        self.text_encoder = text_encoder_for(config["progress_config"])
+        self.seed = seed
+        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.reset()
+
+    @classmethod
+    def from_run(cls, run: Path, checkpoint: Path | None = None, **kwargs: Any) -> ProWAMPolicy:
+        config, model, _ = load_wam_run(run, checkpoint)
+        return cls(model, config, **kwargs)
+
+    # -- state ----------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None) -> None:
+        """A new episode: SS-DTPE memory back to Z_{-1}, start-action token next, empty chunk."""
+        enc = self.model.progress.encoder
+        self._state: ProgressState = enc.initial_state(1, self.device)
+        self._z_prev = enc.z_init.detach()[None].to(self.device)  # Z_{-1}
+        self._prev_action = torch.zeros(1, enc.action_dim, device=self.device)
+        self._t = 0
+        self._queue: list[np.ndarray] = []
+        self._generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
+        self.last_gate: float | None = None
+
+    # -- inputs -----------------------------------------------------------------------------
+
+    def _text(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        if instruction not in self._text_cache:
+            enc = self.text_encoder.encode(instruction)
+            feats = enc.features[None].to(self.device)  # (1, M, D) or ids (1, M, 1)
+            mask = torch.ones(1, feats.shape[1], dtype=torch.bool, device=self.device)
+            with torch.no_grad():
+                feats = self.model.progress.text(feats)
+            self._text_cache[instruction] = (feats, mask)
+        return self._text_cache[instruction]
+
+    def _image(self, observation: Mapping[str, Any]) -> torch.Tensor:
+        if self.image_key not in observation:
+            raise PolicyError(f"observation has no {self.image_key!r} (keys: {', '.join(sorted(observation))})")
+        img = torch.as_tensor(np.asarray(observation[self.image_key]))
+        if img.ndim != 3 or 3 not in (img.shape[0], img.shape[-1]):
+            raise PolicyError(f"observation[{self.image_key!r}] must be an (H, W, 3) image, got {tuple(img.shape)}")
+        if img.shape[-1] == 3 and img.shape[0] != 3:
+            img = img.permute(2, 0, 1)  # (3, H, W)
+        if img.dtype != torch.uint8:
+            img = (img.float().clamp(0, 1) * 255).round().to(torch.uint8)  # a float image in [0, 1]
+        size = tuple(self.cfg.image_size)
+        frame = img[None].to(self.device)
+        if tuple(frame.shape[-2:]) != size:  # the same resize as the training frames (data.load_episodes)
+            frame = F.interpolate(frame.float(), size=size, mode="bilinear", antialias=True, align_corners=False)
+            frame = frame.round().clamp(0, 255).to(torch.uint8)
+        return frame.float() / 255.0  # (1, 3, H, W)
+
+    def _state_vec(self, observation: Mapping[str, Any]) -> torch.Tensor:
+        if OBS_STATE not in observation:
+            raise PolicyError(f"observation has no {OBS_STATE!r}")
+        s = np.asarray(observation[OBS_STATE], dtype=np.float32).reshape(-1)
+        if s.shape != self.state_norm.mean.shape:
+            raise PolicyError(f"observation[{OBS_STATE!r}] has {s.shape[0]} values, the run expects "
+                              f"{self.state_norm.mean.shape[0]}")  # fmt: skip
+        return torch.from_numpy(self.state_norm(s))[None].to(self.device)
+
+    # -- one tick ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        """The remaining action chunk (k, A) in dataset units, k <= n_action_steps; row 0 is executed now."""
+        enc = self.model.progress.encoder
+        image = self._image(observation)
+        state = self._state_vec(observation)
+        text, tmask = self._text(instruction)
+        is_first = torch.tensor([self._t == 0], device=self.device)
+        t_norm = enc.cfg.normalise_time(torch.tensor([self._t], device=self.device))
+        z, self._state = enc.step(image, self._prev_action, is_first, text, tmask, t_norm, self._state)
+        if not self._queue:
+            batch = WAMBatch(
+                image=image,
+                future_images=torch.zeros(1, self.cfg.future_frames, *image.shape[1:], device=self.device),
+                future_valid=torch.zeros(1, self.cfg.future_frames, dtype=torch.bool, device=self.device),
+                state=state,
+                text=text,
+                text_mask=tmask,
+                z=z,
+                z_prev=self._z_prev,
+                prev_action=self._prev_action,
+                t_norm=torch.tensor([self._t / self.cfg.mean_episode_length], device=self.device),
+                actions=torch.zeros(1, self.cfg.action_horizon, enc.action_dim, device=self.device),
+                action_valid=torch.zeros(1, self.cfg.action_horizon, dtype=torch.bool, device=self.device),
+                gate_target=torch.zeros(1, device=self.device),
+                gate_valid=torch.zeros(1, dtype=torch.bool, device=self.device),
+            )
+            actions, _, d = self.model.wam.sample(batch, generator=self._generator)
+            self.last_gate = float(d[0])
+            chunk = self.action_norm.inverse(actions[0, : self.n_action_steps].cpu().numpy())  # (n, A)
+            self._queue = list(chunk)
+        chunk = np.stack(self._queue)
+        executed = self._queue.pop(0)
+        self._prev_action = torch.from_numpy(self.action_norm(executed))[None].to(self.device)  # a_{t-1} next tick
+        self._z_prev = z
+        self._t += 1
+        return chunk

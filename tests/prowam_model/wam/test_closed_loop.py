@@ -1,0 +1,22 @@
+"""Closed-loop rollouts of a stage-2 run in prowam/PickPlace-v0 (``prowam eval RUN2 --env``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from prowam_cli.main import main
+
+
+def test_closed_loop_eval_reports_success_and_stage_completion(
+    stage2: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cl"
+    args = ["eval", str(stage2), "--env", "prowam/PickPlace-v0", "--episodes", "1", "--out", str(out)]
+    assert main(args + ["--video", str(tmp_path / "r.mp4")]) == 0
+    assert "success rate" in capsys.readouterr().out
+    m = json.loads((out / "closed_loop.json").read_text())
+    assert m["episodes"] == 1 and set(m["stage_completion"]) == {"S_1", "S_2", "S_3"}
+    assert (tmp_path / "r.mp4").stat().st_size > 0

@@ -1,0 +1,197 @@
+"""HPIM identities: the layer schedule, omega's mean, d_t = 0, where the bias lands, the gate loss."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from prowam_model.wam.hpim import HPIM, HPIMConfig, LocalRelevance, layer_schedule, modulation_bias
+from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig, gate_loss
+from prowam_model.wam.mot import Layout, MoTLayer, joint_mask, shared_attention
+
+LAYOUT = Layout(context=7, current=4, future=8, action=5)
+
+
+def test_layer_schedule_matches_the_formula_at_first_middle_and_last_layer() -> None:
+    psi, delta, nu = 1.0, 0.1, 1.0
+    eta = layer_schedule(5, psi, delta, nu)
+    assert eta[0].item() == pytest.approx(delta)
+    assert eta[2].item() == pytest.approx(psi)  # sin(pi * 2 / 4) = 1
+    assert eta[4].item() == pytest.approx(delta)
+    assert eta[1].item() == pytest.approx(delta + (psi - delta) * math.sin(math.pi / 4))
+    sharp = layer_schedule(4, 0.8, 0.2, 3.0)  # the middle of N = 4 falls between layers 1 and 2
+    assert sharp[1].item() == pytest.approx(0.2 + 0.6 * math.sin(math.pi / 3) ** 3)
+    uniform = layer_schedule(5, psi, delta, nu, uniform=True)
+    assert torch.allclose(uniform, torch.full((5,), eta.mean().item()))
+    assert torch.allclose(layer_schedule(2, psi, delta, nu), torch.tensor([delta, delta]))
+
+
+def test_omega_averages_to_one_over_future_latents() -> None:
+    torch.manual_seed(0)
+    branch = LocalRelevance(HPIMConfig(dim=16, heads=2), video_dim=24, progress_dim=12)
+    omega = branch(torch.randn(3, 10, 24) * 3.0, torch.randn(3, 8, 12))
+    assert omega.shape == (3, 10)
+    assert torch.allclose(omega.mean(-1), torch.ones(3), atol=1e-6)
+    assert (omega > 0).all() and omega.std() > 1e-3  # not trivially uniform
+
+
+def _hpim(**overrides: object) -> HPIM:
+    cfg = dataclasses.replace(HPIMConfig(dim=16, heads=2), **overrides)
+    return HPIM(cfg, num_layers=5, video_dim=24, obs_dim=6, text_dim=10, progress_dim=12)
+
+
+def test_with_zero_gate_and_uniform_schedule_the_modulation_is_log_eta_on_future_keys() -> None:
+    torch.manual_seed(1)
+    hpim = _hpim(schedule="uniform")
+    allowed = joint_mask(LAYOUT)
+    eta = hpim.eta[2].item()
+    d = torch.zeros(2)
+    h_fut, z = torch.randn(2, LAYOUT.future, 24), torch.randn(2, 8, 12)
+    log_beta = hpim.log_beta(2, h_fut, z, d)
+    assert torch.allclose(log_beta, torch.full_like(log_beta, math.log(eta + hpim.cfg.eps)))
+    bias = modulation_bias(allowed, log_beta, LAYOUT.action_rows, LAYOUT.future_cols)
+    expected = torch.zeros(1, 1, LAYOUT.total, LAYOUT.total)
+    expected[..., LAYOUT.action_rows, LAYOUT.future_cols] = math.log(eta + hpim.cfg.eps)
+    expected = expected.masked_fill(~allowed, float("-inf"))
+    assert torch.equal(bias, expected.expand_as(bias))
+    # ... so the attention equals the unmodulated one with log(eta) added to the future keys.
+    layer = MoTLayer(16, 2, 2)
+    q, k, v = torch.randn(3, 2, 2, LAYOUT.total, 8).unbind(0)
+    out, weights = shared_attention(q, k, v, bias)
+    base = modulation_bias(allowed, None, LAYOUT.action_rows, LAYOUT.future_cols)
+    logits = q @ k.transpose(-1, -2) / math.sqrt(8) + base
+    logits[..., LAYOUT.action_rows, LAYOUT.future_cols] += math.log(eta)
+    assert torch.allclose(weights, logits.softmax(-1), atol=1e-4)
+    del layer
+
+
+def test_only_action_query_to_future_key_logits_change() -> None:
+    torch.manual_seed(2)
+    hpim = _hpim()
+    allowed = joint_mask(LAYOUT)
+    d = torch.tensor([0.3, 0.9])
+    log_beta = hpim.log_beta(1, torch.randn(2, LAYOUT.future, 24), torch.randn(2, 8, 12), d)
+    bias = modulation_bias(allowed, log_beta, LAYOUT.action_rows, LAYOUT.future_cols)
+    base = modulation_bias(allowed, None, LAYOUT.action_rows, LAYOUT.future_cols).expand_as(bias)
+    changed = (bias != base).any(0)[0]  # (L, L)
+    where = torch.zeros_like(changed)
+    where[LAYOUT.action_rows, LAYOUT.future_cols] = True
+    assert torch.equal(changed, where)
+    q, k, v = torch.randn(3, 2, 2, LAYOUT.total, 8).unbind(0)
+    _, w_mod = shared_attention(q, k, v, bias)
+    _, w_base = shared_attention(q, k, v, base)
+    video_rows = slice(0, LAYOUT.video)
+    assert torch.equal(w_mod[..., video_rows, :], w_base[..., video_rows, :])  # non-action queries untouched
+    assert not torch.allclose(w_mod[..., LAYOUT.action_rows, :], w_base[..., LAYOUT.action_rows, :])
+    # one softmax over all keys: action rows still sum to 1 and masked keys stay at 0
+    assert torch.allclose(w_mod.sum(-1), torch.ones(2, 2, LAYOUT.total), atol=1e-6)
+    assert (w_mod[..., ~allowed] == 0).all()
+
+
+def _batch(b: int = 3, text_len: int = 6) -> WAMBatch:
+    g = torch.Generator().manual_seed(3)
+    lengths = torch.tensor([text_len, text_len - 2, text_len - 1])[:b]
+    return WAMBatch(
+        image=torch.rand(b, 3, 32, 32, generator=g),
+        future_images=torch.rand(b, 2, 3, 32, 32, generator=g),
+        future_valid=torch.tensor([[True, True], [True, False], [True, True]])[:b],
+        state=torch.randn(b, 5, generator=g),
+        text=torch.randn(b, text_len, 10, generator=g),
+        text_mask=torch.arange(text_len)[None] < lengths[:, None],
+        z=torch.randn(b, 4, 12, generator=g),
+        z_prev=torch.randn(b, 4, 12, generator=g),
+        prev_action=torch.randn(b, 3, generator=g),
+        t_norm=torch.rand(b, generator=g),
+        actions=torch.randn(b, 6, 3, generator=g),
+        action_valid=torch.ones(b, 6, dtype=torch.bool),
+        gate_target=torch.tensor([1.0, 0.0, 1.0])[:b],
+        gate_valid=torch.tensor([True, True, False])[:b],
+    )
+
+
+def _wam(variant: str = "prowam", **hpim: object) -> JointWAM:
+    cfg = WAMConfig(
+        dim=32, heads=2, layers=4, action_horizon=6, future_frames=2, frame_stride=2, image_size=(32, 32),
+        latent="pooled_pixels", latent_resolution=8, latent_patch=4, variant=variant,
+        hpim=HPIMConfig(dim=16, heads=2, **hpim),
+    )  # fmt: skip
+    torch.manual_seed(4)
+    model = JointWAM(cfg, action_dim=3, state_dim=5, text_dim=10, progress_dim=12, progress_tokens=4)
+    for layer in model.mot.layers:  # adaLN starts at zero (identity blocks); give the blocks something to do
+        for expert in (layer.video, layer.action):
+            torch.nn.init.normal_(expert.modulation.weight, std=0.05)
+            torch.nn.init.normal_(expert.modulation.bias, std=0.5)
+    return model
+
+
+def test_in_the_full_model_video_attention_rows_are_identical_with_and_without_modulation() -> None:
+    model = _wam()
+    batch = _batch()
+    cur = model.latents.encode(batch.image[:, None])[:, 0]
+    layout = model.layout(batch.text.shape[1])
+    allowed = model.allowed(layout, batch.text_mask)
+    ctx = model.context_tokens(batch, cur, batch.z)
+    noisy_v = torch.randn(3, layout.future, model.latents.channels)
+    noisy_a = torch.randn(3, 6, 3)
+    sigma = torch.full((3,), 0.5)
+    d = torch.tensor([0.2, 0.8, 1.0])
+    v_mod, a_mod, w_mod = model.velocities(ctx, noisy_v, noisy_a, sigma, sigma, layout, allowed, batch.z, d, True)
+    hpim = model.hpim
+    model.hpim = None  # the same weights, unmodulated
+    v_base, a_base, w_base = model.velocities(ctx, noisy_v, noisy_a, sigma, sigma, layout, allowed, batch.z, d, True)
+    model.hpim = hpim
+    rows = slice(0, layout.video)
+    for wm, wb in zip(w_mod, w_base, strict=True):
+        assert torch.allclose(wm[..., rows, :], wb[..., rows, :], atol=1e-6)
+    assert torch.allclose(v_mod, v_base, atol=1e-6)  # video never attends to actions
+    assert not torch.allclose(a_mod, a_base, atol=1e-4)
+    # padded text keys get no attention from anyone
+    for wm in w_mod:
+        assert (wm[1, :, :, 4:6] == 0).all()
+
+
+def test_gate_loss_ignores_invalid_frames() -> None:
+    logit = torch.tensor([2.0, -1.0, 0.5, 3.0])
+    target = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    valid = torch.tensor([True, True, False, False])
+    loss = gate_loss(logit, target, valid)
+    p = torch.sigmoid(logit[:2])
+    hand = -(torch.log(p[0]) + torch.log(1 - p[1])) / 2
+    assert loss.item() == pytest.approx(hand.item(), rel=1e-6)
+    flipped = gate_loss(logit, torch.tensor([1.0, 0.0, 0.0, 1.0]), valid)
+    assert flipped.item() == pytest.approx(loss.item(), rel=1e-7)
+    assert gate_loss(logit, target, torch.zeros(4, dtype=torch.bool)).item() == 0.0
+
+
+def test_every_variant_and_ablation_switch_trains_and_samples() -> None:
+    batch = _batch()
+    cases = [("prowam", {}), ("no_hpim", {}), ("action_only", {}), ("joint", {})]
+    cases += [("prowam", {k: v}) for k, v in [
+        ("gate", "one"), ("gate", "zero"), ("relevance", "uniform"), ("schedule", "uniform"), ("use_delta_z", False),
+        ("gate_progress", False), ("relevance_progress", False), ("path", "action_visual"), ("path", "all_future"),
+        ("gate_supervision", False),
+    ]]  # fmt: skip
+    for variant, switch in cases:
+        model = _wam(variant, **switch)
+        out = model(batch, generator=torch.Generator().manual_seed(0))
+        assert torch.isfinite(out.loss), (variant, switch)
+        out.loss.backward()
+        grads = [p.grad for p in model.action_head.parameters()]
+        assert all(g is not None and g.abs().sum() > 0 for g in grads), (variant, switch)
+        actions, latents, d = model.sample(batch, generator=torch.Generator().manual_seed(0))
+        assert actions.shape == (3, 6, 3) and latents.shape == (3, 8, 48) and d.shape == (3,)
+        assert ("gate" in out.parts) == (variant == "prowam" and switch.get("gate", "learned") == "learned")
+        if variant == "prowam" and switch.get("gate_supervision") is False:
+            assert out.loss.item() == pytest.approx((out.parts["act"] + out.parts["vid"]).item(), rel=1e-6)
+
+
+def test_hpim_config_rejects_conflicting_values_naming_both() -> None:
+    with pytest.raises(ValueError, match=r"delta \(0.5\) <= hpim.psi \(0.2\)"):
+        HPIMConfig(psi=0.2, delta=0.5)
+    with pytest.raises(ValueError, match=r"hpim.dim \(30\) must be divisible by hpim.heads \(4\)"):
+        HPIMConfig(dim=30, heads=4)
+    with pytest.raises(ValueError, match="hpim.path must be one of"):
+        HPIMConfig(path="everywhere")
