@@ -1,10 +1,17 @@
-"""Online policy latency: ms per control tick (SS-DTPE update) and per action chunk (WAM sampling).
+"""Online policy latency: ms per control tick, synchronous and asynchronous, with and without the KV cache.
 
 Loads a stage-2 run as ``ProWAMPolicy`` and drives it with observations of the sample task's
-gymnasium env (``prowam/PickPlace-v0``), timing every ``act`` call; ticks that replan (every
-``n_action_steps``) include the Euler sampling of a new chunk. The limit it is compared
-against: the control period of the dataset (1/15 s = 66.7 ms at 15 fps) — a tick that
-replans must fit in it for synchronous control. A figure printer, not a test.
+gymnasium env (``prowam/PickPlace-v0``), timing every ``act`` call. Settings, each in turn on the
+same run and episodes:
+
+- ``uncached``: the context recomputed at every Euler step (the form before the KV cache);
+- ``sync``: KV cache, the run's Euler steps, a replanning tick samples the chunk itself;
+- ``sync-K``: the same with K Euler steps (``--euler-steps``, default 5 and 3);
+- ``async``: KV cache, the next chunk sampled in a background thread ``--async-lead`` ticks early.
+
+The limit: the control period of the dataset (1/15 s = 66.7 ms at 15 fps); half of it (33 ms) is
+the target for a synchronous replanning tick. A figure printer, not a test; run it on an idle
+machine.
 
     .venv/bin/python bench/bench_policy.py runs/sample/wam
     .venv/bin/python bench/bench_policy.py runs/sample/wam --ticks 200 --device cuda
@@ -17,13 +24,46 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("TQDM_DISABLE", "1")
 
-import numpy as np
-import torch
+import gymnasium as gym  # noqa: E402 (after TQDM_DISABLE)
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from _common import cpu_model  # noqa: E402
+
+import prowam_env  # noqa: E402, F401 (registers prowam/PickPlace-v0)
+from prowam_model.wam.policy import ProWAMPolicy  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+PERIOD_MS = 1000 / 15
+
+
+def measure(policy: ProWAMPolicy, ticks: int, device: str) -> tuple[list[float], list[float]]:
+    """(ms of ticks that took a new chunk, ms of the other ticks) over ``ticks`` ticks of the env."""
+    env = gym.make("prowam/PickPlace-v0").unwrapped
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    policy.act(obs, env.task)  # warm-up (allocations, first text encoding)
+    policy.reset()
+    chunk_ms, tick_ms = [], []
+    for i in range(ticks):
+        replans = i % policy.n_action_steps == 0
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        chunk = policy.act(obs, env.task)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        ms = 1000 * (time.perf_counter() - t0)
+        (chunk_ms if replans else tick_ms).append(ms)
+        obs, _, terminated, truncated, _ = env.step(chunk[0])
+        if terminated or truncated:
+            obs, _ = env.reset(seed=i)
+            policy.reset()
+    env.close()
+    return chunk_ms, tick_ms
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,48 +72,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int, default=96)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--euler-steps", type=int, nargs="*", default=[5, 3], help="fewer Euler steps to time")
+    p.add_argument("--async-lead", type=int, default=1, help="ticks ahead the asynchronous mode starts a chunk")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-
-    import gymnasium as gym
-
-    import prowam_env  # noqa: F401
-    from prowam_model.wam.policy import ProWAMPolicy
-
-    policy = ProWAMPolicy.from_run(args.run, device=args.device)
-    env = gym.make("prowam/PickPlace-v0").unwrapped
-    obs, _ = env.reset(seed=0)
-    policy.reset()
-    policy.act(obs, env.task)  # warm-up (allocations, first text encoding)
-    policy.reset()
-    tick_ms, chunk_ms = [], []
-    for i in range(args.ticks):
-        replans = i % policy.n_action_steps == 0
-        if args.device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        chunk = policy.act(obs, env.task)
-        if args.device.startswith("cuda"):
-            torch.cuda.synchronize()
-        ms = 1000 * (time.perf_counter() - t0)
-        (chunk_ms if replans else tick_ms).append(ms)
-        obs, _, terminated, truncated, _ = env.step(chunk[0])
-        if terminated or truncated:
-            obs, _ = env.reset(seed=i)
-            policy.reset()
-    cfg = policy.cfg
-    period_ms = 1000 / 15
-    print(f"policy {args.run} ({cfg.variant}, H_a {cfg.action_horizon}, {cfg.flow.infer_steps} Euler steps, "
-          f"n_action_steps {policy.n_action_steps}) on {args.device}, "
+    print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; "
           f"torch threads {torch.get_num_threads()}")  # fmt: skip
-    print(f"tick without replanning (SS-DTPE update): median {np.median(tick_ms):7.2f} ms  p90 "
-          f"{np.percentile(tick_ms, 90):7.2f} ms  ({len(tick_ms)} ticks)")  # fmt: skip
-    print(f"tick with a new action chunk           : median {np.median(chunk_ms):7.2f} ms  p90 "
-          f"{np.percentile(chunk_ms, 90):7.2f} ms  ({len(chunk_ms)} chunks)")  # fmt: skip
-    amortised = (np.sum(tick_ms) + np.sum(chunk_ms)) / args.ticks
-    print(f"amortised per tick {amortised:.2f} ms; control period at 15 fps {period_ms:.1f} ms "
-          f"-> replanning tick uses {np.median(chunk_ms) / period_ms:.0%} of it")  # fmt: skip
+    settings: list[tuple[str, dict[str, Any]]] = [("uncached", {"kv_cache": False}), ("sync", {})]
+    settings += [(f"sync-{k}", {"euler_steps": k}) for k in args.euler_steps]
+    settings += [(f"async (lead {args.async_lead})", {"async_lead": args.async_lead})]
+    for name, kwargs in settings:
+        policy = ProWAMPolicy.from_run(args.run, device=args.device, **kwargs)
+        chunk_ms, tick_ms = measure(policy, args.ticks, args.device)
+        policy.close()
+        steps = kwargs.get("euler_steps", policy.cfg.flow.infer_steps)
+        worst = max(chunk_ms + tick_ms)
+        print(
+            f"{name:<16} {steps:>2} Euler steps: new-chunk tick median {np.median(chunk_ms):6.1f} ms "
+            f"(p90 {np.percentile(chunk_ms, 90):6.1f}), other ticks median {np.median(tick_ms):5.1f} ms, "
+            f"slowest tick {worst:6.1f} ms = {worst / PERIOD_MS:.0%} of the {PERIOD_MS:.1f} ms period"
+        )
+    cfg = policy.cfg
+    print(f"policy {args.run} ({cfg.variant}, H_a {cfg.action_horizon}, n_action_steps {policy.n_action_steps}) "
+          f"on {args.device}")  # fmt: skip
     return 0
 
 

@@ -51,6 +51,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--env", help="closed loop: a gymnasium env id (e.g. prowam/PickPlace-v0)")
     p.add_argument("--video", type=Path, help="closed loop: write the first rollout as an MP4")
     p.add_argument("--n-action-steps", type=int, help="closed loop: actions executed per chunk (default H_a / 2)")
+    p.add_argument("--euler-steps", type=int, help="stage 2: Euler steps per chunk (default: the run's)")
+    p.add_argument(
+        "--async-lead",
+        type=int,
+        default=0,
+        help="closed loop: sample the next chunk in the background, this many ticks before the current one ends "
+        "(0: synchronous)",
+    )
     p.set_defaults(run=run)
 
 
@@ -125,7 +133,8 @@ def _offline_wam(args: argparse.Namespace) -> int:
 
     if args.stride < 1:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
-    m = evaluate_wam(args.run_dir, args.dataset, args.out, args.checkpoint, _episodes(args), args.stride, args.seed)
+    m = evaluate_wam(args.run_dir, args.dataset, args.out, args.checkpoint, _episodes(args), args.stride, args.seed,
+                     euler_steps=args.euler_steps)  # fmt: skip
     a, g = m["action"], m["gate"]
     print(f"{m['variant']} on held-out episodes {m['episodes']} ({m['checkpoint']})")
     print(f"action chunk  L1 {a['l1']:.4f}  MSE {a['mse']:.5f}  (L1 at step 1 {a['l1_by_step'][0]:.4f}, "
@@ -158,9 +167,9 @@ def _closed_loop(args: argparse.Namespace) -> int:
     try:
         m = evaluate_closed_loop(
             args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
-            progress=sys.stderr.isatty(),
+            progress=sys.stderr.isatty(), euler_steps=args.euler_steps, async_lead=args.async_lead,
         )  # fmt: skip
-    except (EnvSetupError, EnvError, PolicyError) as err:
+    except (EnvSetupError, EnvError, PolicyError, ValueError) as err:
         return fail(str(err))
     sk = "  ".join(f"{name} {s:.2f}" for name, s in m["stage_completion"].items())
     lo, hi = m["success_ci95"]

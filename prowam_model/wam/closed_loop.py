@@ -41,23 +41,30 @@ def evaluate_closed_loop(
     n_action_steps: int | None = None,
     checkpoint: Path | None = None,
     progress: bool = False,
+    euler_steps: int | None = None,
+    async_lead: int = 0,
 ) -> dict[str, Any]:
     """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
     from prowam_env.rollout import rollout
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 for a closed-loop eval, got {episodes}")
-    policy = ProWAMPolicy.from_run(run, checkpoint, n_action_steps=n_action_steps, seed=seed)
+    policy = ProWAMPolicy.from_run(
+        run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead
+    )
     env = make_env(env_name)
     try:
         result = rollout(env.unwrapped, policy, episodes, seed, video_path=video, progress=progress)
     finally:
         env.close()
+        policy.close()
     metrics = {
         "run": str(Path(run).resolve()),
         "env": env_name,
         "seed": seed,
         "n_action_steps": policy.n_action_steps,
+        "euler_steps": euler_steps,
+        "async_lead": async_lead,
         "variant": policy.cfg.variant,
         **result.to_dict(),
     }

@@ -24,7 +24,7 @@ from prowam_model.episodes import DataError
 from prowam_model.progress.eval import progress_metrics, rollout
 from prowam_model.wam.data import WAMEpisode, cache_latents, collate, normalizers, prepare
 from prowam_model.wam.joint_wam import WAMConfig
-from prowam_model.wam.model import ProWAM
+from prowam_model.wam.model import ProWAM, set_euler_steps
 from prowam_model.wam.runs import load_wam_run
 
 
@@ -194,9 +194,14 @@ def evaluate_wam(
     episodes: list[int] | None = None,
     stride: int = 1,
     seed: int = 0,
+    euler_steps: int | None = None,
 ) -> dict[str, Any]:
-    """Metrics of ``run`` on its held-out episodes (or ``episodes``) of ``dataset``; writes metrics.json + PNGs."""
+    """Metrics of ``run`` on its held-out episodes (or ``episodes``) of ``dataset``; writes metrics.json + PNGs.
+
+    ``euler_steps`` overrides the run's number of Euler steps per chunk."""
     config, model, ckpt = load_wam_run(run, checkpoint)
+    if euler_steps is not None:
+        set_euler_steps(model.wam, euler_steps)
     dataset = Path(dataset or config["dataset"])
     cfg = WAMConfig.from_dict(config["model"])
     data, text = prepare(dataset, config["progress_config"], model.progress)
@@ -220,7 +225,7 @@ def evaluate_wam(
         "episodes": [t.episode_index for t in traces],
         "variant": cfg.variant,
         "frame_stride": stride,
-        "euler_steps": cfg.flow.infer_steps,
+        "euler_steps": euler_steps or cfg.flow.infer_steps,
         "action": action_metrics(errs),
         "gate": gate_metrics(gate, y, valid) if model.wam.hpim is not None else {"available": False},
         "relevance": relevance_by_label(traces),

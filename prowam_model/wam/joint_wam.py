@@ -35,7 +35,7 @@ from prowam_model.wam.latents import (
     PooledPixelLatents,
     sincos_2d,
 )
-from prowam_model.wam.mot import Layout, MoT, joint_mask
+from prowam_model.wam.mot import ContextCache, Layout, MoT, joint_mask
 
 VARIANTS = ("prowam", "no_hpim", "action_only", "joint")
 PROGRESS_SOURCES = ("ss_dtpe", "stateless", "time_only")
@@ -370,13 +370,15 @@ class JointWAM(nn.Module):
         d: Tensor,
         return_weights: bool = False,
         record: dict[str, list[Tensor]] | None = None,
+        cache: ContextCache | None = None,
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
-        """One network evaluation: noisy future latents (B, F, C) and actions (B, H_a, A) -> velocities."""
+        """One network evaluation: noisy future latents (B, F, C) and actions (B, H_a, A) -> velocities.
+
+        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then)."""
         b, s, nf = context.shape[0], self.tokens_per_frame, self.cfg.future_frames
         fut = self.latent_in(noisy_future).reshape(b, nf, s, -1) + self.frame_pos[1:] + self.spatial_pos
-        h_video = torch.cat([context, fut.reshape(b, nf * s, -1)], dim=1)  # (B, C + F, D)
+        h_future = fut.reshape(b, nf * s, -1)  # (B, F, D)
         h_action = self.action_in(noisy_actions) + self.action_pos  # (B, H_a, D)
-        sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future
         hpim, cfg = self.hpim, self.cfg.hpim
 
         def bias_fn(layer: int, h_future: Tensor) -> Tensor:
@@ -391,10 +393,21 @@ class JointWAM(nn.Module):
                 allowed, log_beta, layout.action_rows, layout.future_cols, layout.current_cols, cfg.path, log_eta
             )
 
+        if cache is not None:
+            h_future, h_action = self.mot.forward_cached(h_future, h_action, sigma_v, sigma_a, layout, bias_fn, cache)
+            return self.video_head(h_future), self.action_head(h_action), []
+        h_video = torch.cat([context, h_future], dim=1)  # (B, C + F, D)
+        sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future
         h_video, h_action, weights = self.mot(h_video, h_action, sig_v, sigma_a, layout, bias_fn, return_weights)
         v_vid = self.video_head(h_video[:, layout.future_cols])  # (B, F, C)
         v_act = self.action_head(h_action)  # (B, H_a, A)
         return v_vid, v_act, weights
+
+    def context_cache(self, context: Tensor, layout: Layout, allowed: Tensor) -> ContextCache:
+        """The context's keys and values at every layer, for the Euler steps of one chunk."""
+        ctx = layout.context_cols
+        bias = modulation_bias(allowed[:, ctx, ctx], None, ctx, ctx)  # (B, 1, C, C): the mask alone
+        return self.mot.cache_context(context, bias)
 
     # -- training -----------------------------------------------------------------------------
 
@@ -447,11 +460,17 @@ class JointWAM(nn.Module):
 
     @torch.no_grad()
     def sample(
-        self, batch: WAMBatch, generator: torch.Generator | None = None, record: dict[str, list[Tensor]] | None = None
+        self,
+        batch: WAMBatch,
+        generator: torch.Generator | None = None,
+        record: dict[str, list[Tensor]] | None = None,
+        kv_cache: bool = True,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Euler sampling of both streams from noise: actions (B, H_a, A), future latents (B, F, C), d_t (B,).
 
-        ``record``, if given, collects omega of every layer and step (``record["omega"]``).
+        ``record``, if given, collects omega of every layer and step (``record["omega"]``). With ``kv_cache``
+        the context's keys and values are computed once for all Euler steps (the same result, within float
+        rounding: the clean context attends to itself alone).
         """
         b, dev = batch.image.shape[0], batch.image.device
         cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
@@ -462,10 +481,12 @@ class JointWAM(nn.Module):
         context = self.context_tokens(batch, cur, z)
         x_v = torch.randn(b, layout.future, self.latents.channels, device=dev, generator=generator)
         x_a = torch.randn(b, self.cfg.action_horizon, self.action_dim, device=dev, generator=generator)
+        cache = self.context_cache(context, layout, allowed) if kv_cache else None
         sigmas, deltas = self.flow.grid(dev)
         for sigma, delta in zip(sigmas, deltas, strict=True):
             s = sigma.expand(b)
-            v_vid, v_act, _ = self.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, record=record)
+            v_vid, v_act, _ = self.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, record=record,
+                                              cache=cache)  # fmt: skip
             x_v = self.flow.step(x_v, v_vid, delta)
             x_a = self.flow.step(x_a, v_act, delta)
         return x_a, x_v, d

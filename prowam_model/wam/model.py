@@ -8,6 +8,7 @@ train --stage wam`` run with its weights. (``prowam_model.wam.runs.load_wam_run`
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -15,6 +16,7 @@ from torch import nn
 
 from prowam_model.checkpoint import load_weights, open_checkpoint
 from prowam_model.progress.model import ProgressModel, build_progress_model
+from prowam_model.wam.flow import RectifiedFlow
 from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 
 if TYPE_CHECKING:
@@ -74,6 +76,16 @@ def build_wam(
     from prowam_model.wam.fastwam import FastJointWAM
 
     return ProWAM(progress, FastJointWAM(cfg, fastwam, **kwargs))
+
+
+def set_euler_steps(wam: nn.Module, steps: int) -> None:
+    """Sample with ``steps`` Euler steps instead of the config's (``flow.infer_steps``; Fast-WAM's own)."""
+    if steps < 1:
+        raise ValueError(f"euler_steps must be >= 1, got {steps}")
+    if isinstance(wam, JointWAM):
+        wam.flow = RectifiedFlow(dataclasses.replace(wam.cfg.flow, infer_steps=int(steps)))
+    else:  # FastJointWAM: LeRobot's sampler reads its backbone config
+        wam.fcfg = dataclasses.replace(wam.fcfg, num_inference_steps=int(steps))
 
 
 def build_prowam(config: dict[str, Any]) -> ProWAM:

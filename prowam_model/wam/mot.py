@@ -172,6 +172,53 @@ class MoTLayer(nn.Module):
         out = out.transpose(1, 2).reshape(b, -1, d)  # (B, L, D)
         return self.video.post(h_video, out[:, :nv], mod_v), self.action.post(h_action, out[:, nv:], mod_a), weights
 
+    def _heads(self, qkv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        b, n, three_d = qkv.shape
+        q, k, v = qkv.reshape(b, n, 3, self.heads, three_d // 3 // self.heads).permute(2, 0, 3, 1, 4)
+        return q, k, v  # each (B, H, N, dh)
+
+    def context_step(self, h_context: Tensor, emb_context: Tensor, bias: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The context rows alone (they attend to the context only): next hidden (B, C, D) and their keys and
+        values (B, H, C, dh), which every later query of this layer reuses."""
+        b, c, d = h_context.shape
+        qkv, mod = self.video.pre(h_context, emb_context, (c,))
+        q, k, v = self._heads(qkv)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias).transpose(1, 2).reshape(b, c, d)
+        return self.video.post(h_context, out, mod), k, v
+
+    def cached_step(
+        self,
+        h_future: Tensor,
+        h_action: Tensor,
+        emb_future: Tensor,
+        emb_action: Tensor,
+        k_context: Tensor,
+        v_context: Tensor,
+        bias: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """The future and action rows against [cached context | future | action] keys; ``bias`` (B, 1, F + Na, L)."""
+        b, nf, d = h_future.shape
+        action_segments = (h_action.shape[1],) if emb_action.shape[1] == 1 else (1,) * h_action.shape[1]
+        qkv_f, mod_f = self.video.pre(h_future, emb_future, (nf,))
+        qkv_a, mod_a = self.action.pre(h_action, emb_action, action_segments)
+        q, k, v = self._heads(torch.cat([qkv_f, qkv_a], dim=1))  # (B, H, F + Na, dh)
+        k, v = torch.cat([k_context, k], dim=2), torch.cat([v_context, v], dim=2)  # (B, H, L, dh)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias).transpose(1, 2).reshape(b, -1, d)
+        return self.video.post(h_future, out[:, :nf], mod_f), self.action.post(h_action, out[:, nf:], mod_a)
+
+
+@dataclass
+class ContextCache:
+    """Every layer's keys and values of the context rows, (B, H, C, dh) each.
+
+    The context is clean (flow time 0) and attends to itself alone, so its keys and values are the
+    same at every Euler step of a chunk: computed once (``MoT.cache_context``), reused by
+    ``MoT.forward_cached`` for the future and action rows.
+    """
+
+    keys: list[Tensor]
+    values: list[Tensor]
+
 
 class MoT(nn.Module):
     """A stack of MoT layers; ``bias_fn(l, h_future)`` supplies each layer's additive attention bias."""
@@ -208,3 +255,36 @@ class MoT(nn.Module):
             if w is not None:
                 all_weights.append(w)
         return h_video, h_action, all_weights
+
+    def cache_context(self, h_context: Tensor, bias: Tensor) -> ContextCache:
+        """``h_context`` (B, C, D) through every layer; ``bias`` (B, 1, C, C) is the context rows' block."""
+        sigma = h_context.new_zeros(h_context.shape[0], 1)  # (B, 1): clean context
+        emb = self.t_mlp_video(timestep_embedding(sigma, self.dim))  # (B, 1, D)
+        keys, values = [], []
+        for layer in self.layers:
+            h_context, k, v = layer.context_step(h_context, emb, bias)
+            keys.append(k)
+            values.append(v)
+        return ContextCache(keys, values)
+
+    def forward_cached(
+        self,
+        h_future: Tensor,
+        h_action: Tensor,
+        sigma_future: Tensor,
+        sigma_action: Tensor,
+        layout: Layout,
+        bias_fn: BiasFn,
+        cache: ContextCache,
+    ) -> tuple[Tensor, Tensor]:
+        """As ``forward`` for the future (B, F, D) and action (B, H_a, D) rows, the context from ``cache``;
+        equal to ``forward``'s future and action outputs (the context never attends to them)."""
+        emb_f = self.t_mlp_video(timestep_embedding(sigma_future[:, None], self.dim))  # (B, 1, D)
+        emb_a = self.t_mlp_action(timestep_embedding(sigma_action[:, None], self.dim))  # (B, 1, D)
+        rows = slice(layout.context, layout.total)
+        for i, layer in enumerate(self.layers):
+            bias = bias_fn(i, h_future)[:, :, rows]  # (B, 1, F + H_a, L)
+            h_future, h_action = layer.cached_step(
+                h_future, h_action, emb_f, emb_a, cache.keys[i], cache.values[i], bias
+            )
+        return h_future, h_action

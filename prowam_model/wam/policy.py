@@ -6,11 +6,22 @@ observation, the previously executed action and the instruction; every ``n_actio
 ticks the WAM (with HPIM on the fresh Z_t) samples a new action chunk. ``act`` returns the
 remaining chunk (k, A) in dataset units; its row 0 is the action to execute now, and that row
 is what the next tick feeds back to SS-DTPE as a_{t-1}.
+
+Two speed-ups for real-time control (``bench/bench_policy.py`` measures them):
+
+- the WAM samples with the context's keys and values cached across the Euler steps, under
+  ``torch.inference_mode``; ``euler_steps`` overrides the run's ``flow.infer_steps``;
+- ``async_lead = L > 0``: the next chunk is sampled in a background thread, started L ticks before
+  the current one runs out, from that tick's observation and Z_t; when it takes over, its first L
+  actions (for the ticks already executed from the old chunk) are skipped, as LeRobot's
+  asynchronous inference aligns chunks. A tick then waits only if sampling took longer than L
+  control periods. ``async_lead = 0`` (default) samples synchronously.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +33,8 @@ from prowam_data.constants import OBS_STATE
 from prowam_model.progress.ss_dtpe import ProgressState
 from prowam_model.text import text_encoder_for
 from prowam_model.wam.data import normalizers
-from prowam_model.wam.joint_wam import WAMBatch, WAMConfig
-from prowam_model.wam.model import ProWAM
+from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
+from prowam_model.wam.model import ProWAM, set_euler_steps
 from prowam_model.wam.runs import load_wam_run
 
 
@@ -41,6 +52,9 @@ class ProWAMPolicy:
         n_action_steps: int | None = None,
         device: str = "cpu",
         seed: int = 0,
+        euler_steps: int | None = None,
+        async_lead: int = 0,
+        kv_cache: bool = True,
     ) -> None:
         self.model = model.to(device).eval()
         self.config = config
@@ -49,12 +63,29 @@ class ProWAMPolicy:
         self.n_action_steps = int(n_action_steps or max(1, self.cfg.action_horizon // 2))
         if not 1 <= self.n_action_steps <= self.cfg.action_horizon:
             raise ValueError(f"n_action_steps {self.n_action_steps} must be in [1, H_a = {self.cfg.action_horizon}]")
+        if not 0 <= async_lead <= self.n_action_steps or async_lead + self.n_action_steps > self.cfg.action_horizon:
+            raise ValueError(
+                f"async_lead {async_lead} must be in [0, n_action_steps = {self.n_action_steps}] with "
+                f"async_lead + n_action_steps <= H_a = {self.cfg.action_horizon}"
+            )
+        self.async_lead = async_lead
+        self.kv_cache = kv_cache  # small backbone: the context's keys and values computed once per chunk
+        if euler_steps is not None:
+            set_euler_steps(self.model.wam, euler_steps)
         self.state_norm, self.action_norm = normalizers(config)
         self.image_key = str(config["image_key"])
         self.text_encoder = text_encoder_for(config["progress_config"])
         self.seed = seed
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: Future[tuple[np.ndarray, float]] | None = None
         self.reset()
+
+    def close(self) -> None:
+        """Stop the background sampler (asynchronous mode)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
     @classmethod
     def from_run(cls, run: Path, checkpoint: Path | None = None, **kwargs: Any) -> ProWAMPolicy:
@@ -65,6 +96,9 @@ class ProWAMPolicy:
 
     def reset(self, seed: int | None = None) -> None:
         """A new episode: SS-DTPE memory back to Z_{-1}, start-action token next, empty chunk."""
+        if self._pending is not None:
+            self._pending.result()  # a chunk still being sampled for the previous episode: let it finish
+            self._pending = None
         enc = self.model.progress.encoder
         self._state: ProgressState = enc.initial_state(1, self.device)
         self._z_prev = enc.z_init.detach()[None].to(self.device)  # Z_{-1}
@@ -114,7 +148,36 @@ class ProWAMPolicy:
 
     # -- one tick ---------------------------------------------------------------------------
 
-    @torch.no_grad()
+    def _batch(self, image: torch.Tensor, state: torch.Tensor, text: torch.Tensor, tmask: torch.Tensor,
+               z: torch.Tensor) -> WAMBatch:  # fmt: skip
+        dev, a_dim = self.device, self.model.progress.encoder.action_dim
+        return WAMBatch(
+            image=image,
+            future_images=torch.zeros(1, self.cfg.future_frames, *image.shape[1:], device=dev),
+            future_valid=torch.zeros(1, self.cfg.future_frames, dtype=torch.bool, device=dev),
+            state=state,
+            text=text,
+            text_mask=tmask,
+            z=z,
+            z_prev=self._z_prev,
+            prev_action=self._prev_action,
+            t_norm=torch.tensor([self._t / self.cfg.mean_episode_length], device=dev),
+            actions=torch.zeros(1, self.cfg.action_horizon, a_dim, device=dev),
+            action_valid=torch.zeros(1, self.cfg.action_horizon, dtype=torch.bool, device=dev),
+            gate_target=torch.zeros(1, device=dev),
+            gate_valid=torch.zeros(1, dtype=torch.bool, device=dev),
+        )
+
+    def _plan(self, batch: WAMBatch, skip: int) -> tuple[np.ndarray, float]:
+        """Sample a chunk: its actions skip .. skip + n_action_steps - 1 in dataset units, and d_t."""
+        with torch.inference_mode():  # thread-local: the background sampler sets it itself
+            wam = self.model.wam
+            extra = {"kv_cache": self.kv_cache} if isinstance(wam, JointWAM) else {}
+            actions, _, d = wam.sample(batch, generator=self._generator, **extra)
+        chunk = self.action_norm.inverse(actions[0, skip : skip + self.n_action_steps].cpu().numpy())  # (n, A)
+        return chunk, float(d[0])
+
+    @torch.inference_mode()
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """The remaining action chunk (k, A) in dataset units, k <= n_action_steps; row 0 is executed now."""
         enc = self.model.progress.encoder
@@ -125,26 +188,17 @@ class ProWAMPolicy:
         t_norm = enc.cfg.normalise_time(torch.tensor([self._t], device=self.device))
         z, self._state = enc.step(image, self._prev_action, is_first, text, tmask, t_norm, self._state)
         if not self._queue:
-            batch = WAMBatch(
-                image=image,
-                future_images=torch.zeros(1, self.cfg.future_frames, *image.shape[1:], device=self.device),
-                future_valid=torch.zeros(1, self.cfg.future_frames, dtype=torch.bool, device=self.device),
-                state=state,
-                text=text,
-                text_mask=tmask,
-                z=z,
-                z_prev=self._z_prev,
-                prev_action=self._prev_action,
-                t_norm=torch.tensor([self._t / self.cfg.mean_episode_length], device=self.device),
-                actions=torch.zeros(1, self.cfg.action_horizon, enc.action_dim, device=self.device),
-                action_valid=torch.zeros(1, self.cfg.action_horizon, dtype=torch.bool, device=self.device),
-                gate_target=torch.zeros(1, device=self.device),
-                gate_valid=torch.zeros(1, dtype=torch.bool, device=self.device),
-            )
-            actions, _, d = self.model.wam.sample(batch, generator=self._generator)
-            self.last_gate = float(d[0])
-            chunk = self.action_norm.inverse(actions[0, : self.n_action_steps].cpu().numpy())  # (n, A)
+            if self._pending is not None:  # asynchronous: the chunk started async_lead ticks ago
+                chunk, self.last_gate = self._pending.result()
+                self._pending = None
+            else:  # synchronous, or the first tick of an episode
+                chunk, self.last_gate = self._plan(self._batch(image, state, text, tmask, z), skip=0)
             self._queue = list(chunk)
+        if self.async_lead and len(self._queue) == self.async_lead and self._pending is None:
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prowam-policy")
+            batch = self._batch(image, state, text, tmask, z)  # this tick's inputs; sampled while it executes
+            self._pending = self._executor.submit(self._plan, batch, self.async_lead)
         chunk = np.stack(self._queue)
         executed = self._queue.pop(0)
         self._prev_action = torch.from_numpy(self.action_norm(executed))[None].to(self.device)  # a_{t-1} next tick

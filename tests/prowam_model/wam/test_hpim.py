@@ -7,9 +7,10 @@ import math
 
 import pytest
 import torch
+from wam_helpers import random_batch, random_wam
 
 from prowam_model.wam.hpim import HPIM, HPIMConfig, LocalRelevance, layer_schedule, modulation_bias
-from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig, gate_loss
+from prowam_model.wam.joint_wam import gate_loss
 from prowam_model.wam.mot import Layout, MoTLayer, joint_mask, shared_attention
 
 LAYOUT = Layout(context=7, current=4, future=8, action=5)
@@ -91,45 +92,9 @@ def test_only_action_query_to_future_key_logits_change() -> None:
     assert (w_mod[..., ~allowed] == 0).all()
 
 
-def _batch(b: int = 3, text_len: int = 6) -> WAMBatch:
-    g = torch.Generator().manual_seed(3)
-    lengths = torch.tensor([text_len, text_len - 2, text_len - 1])[:b]
-    return WAMBatch(
-        image=torch.rand(b, 3, 32, 32, generator=g),
-        future_images=torch.rand(b, 2, 3, 32, 32, generator=g),
-        future_valid=torch.tensor([[True, True], [True, False], [True, True]])[:b],
-        state=torch.randn(b, 5, generator=g),
-        text=torch.randn(b, text_len, 10, generator=g),
-        text_mask=torch.arange(text_len)[None] < lengths[:, None],
-        z=torch.randn(b, 4, 12, generator=g),
-        z_prev=torch.randn(b, 4, 12, generator=g),
-        prev_action=torch.randn(b, 3, generator=g),
-        t_norm=torch.rand(b, generator=g),
-        actions=torch.randn(b, 6, 3, generator=g),
-        action_valid=torch.ones(b, 6, dtype=torch.bool),
-        gate_target=torch.tensor([1.0, 0.0, 1.0])[:b],
-        gate_valid=torch.tensor([True, True, False])[:b],
-    )
-
-
-def _wam(variant: str = "prowam", **hpim: object) -> JointWAM:
-    cfg = WAMConfig(
-        dim=32, heads=2, layers=4, action_horizon=6, future_frames=2, frame_stride=2, image_size=(32, 32),
-        latent="pooled_pixels", latent_resolution=8, latent_patch=4, variant=variant,
-        hpim=HPIMConfig(dim=16, heads=2, **hpim),
-    )  # fmt: skip
-    torch.manual_seed(4)
-    model = JointWAM(cfg, action_dim=3, state_dim=5, text_dim=10, progress_dim=12, progress_tokens=4)
-    for layer in model.mot.layers:  # adaLN starts at zero (identity blocks); give the blocks something to do
-        for expert in (layer.video, layer.action):
-            torch.nn.init.normal_(expert.modulation.weight, std=0.05)
-            torch.nn.init.normal_(expert.modulation.bias, std=0.5)
-    return model
-
-
 def test_in_the_full_model_video_attention_rows_are_identical_with_and_without_modulation() -> None:
-    model = _wam()
-    batch = _batch()
+    model = random_wam()
+    batch = random_batch()
     cur = model.latents.encode(batch.image[:, None])[:, 0]
     layout = model.layout(batch.text.shape[1])
     allowed = model.allowed(layout, batch.text_mask)
@@ -167,7 +132,7 @@ def test_gate_loss_ignores_invalid_frames() -> None:
 
 
 def test_every_variant_and_ablation_switch_trains_and_samples() -> None:
-    batch = _batch()
+    batch = random_batch()
     cases = [("prowam", {}), ("no_hpim", {}), ("action_only", {}), ("joint", {})]
     cases += [("prowam", {k: v}) for k, v in [
         ("gate", "one"), ("gate", "zero"), ("relevance", "uniform"), ("schedule", "uniform"), ("use_delta_z", False),
@@ -175,7 +140,7 @@ def test_every_variant_and_ablation_switch_trains_and_samples() -> None:
         ("gate_supervision", False),
     ]]  # fmt: skip
     for variant, switch in cases:
-        model = _wam(variant, **switch)
+        model = random_wam(variant, **switch)
         out = model(batch, generator=torch.Generator().manual_seed(0))
         assert torch.isfinite(out.loss), (variant, switch)
         out.loss.backward()

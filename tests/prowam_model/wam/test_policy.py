@@ -36,3 +36,38 @@ def test_policy_rejects_bad_observations(stage2: Path) -> None:
         policy.act({"observation.state": np.zeros(9)}, "x")
     with pytest.raises(PolicyError, match="has 7 values, the run expects 9"):
         policy.act({"observation.images.front": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(7)}, "x")
+
+
+@pytest.mark.parametrize("async_lead", [0, 1, 2])
+def test_every_tick_executes_the_action_planned_for_it(stage2: Path, async_lead: int) -> None:
+    """A stand-in sampler writes (tick it was called at, chunk index) into each action: the action executed
+    at tick t is always index t - t_plan of its chunk, synchronous or not, and asynchronous sampling starts
+    ``async_lead`` ticks before the chunk in use runs out."""
+    policy = ProWAMPolicy.from_run(stage2, n_action_steps=2, async_lead=async_lead)  # TINY_W: H_a = 4
+    h_a, a_dim = policy.cfg.action_horizon, policy.model.progress.encoder.action_dim
+    calls: list[int] = []
+
+    def fake_sample(batch, generator=None, **kwargs):  # noqa: ANN001, ANN202
+        tick = int(round(float(batch.t_norm[0]) * policy.cfg.mean_episode_length))
+        calls.append(tick)
+        actions = torch.zeros(1, h_a, a_dim)
+        actions[0, :, 0] = tick  # normalised units: decoded below with the policy's own normaliser
+        actions[0, :, 1] = torch.arange(h_a, dtype=torch.float32)
+        return actions, None, torch.zeros(1)
+
+    policy.model.wam.sample = fake_sample  # type: ignore[method-assign]
+    obs = {"observation.images.front": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(9, np.float32)}
+    for t in range(13):
+        executed = policy.action_norm(policy.act(obs, "pick up the red cube and place it on the blue plate")[0])
+        planned_at, index = round(float(executed[0])), round(float(executed[1]))
+        assert planned_at + index == t, (t, planned_at, index)
+    policy.close()
+    expected = [0, 2, 4, 6] if async_lead == 0 else [0] + [2 * k - async_lead for k in (1, 2, 3)]
+    assert calls[: len(expected)] == expected
+
+
+def test_async_lead_must_fit_the_chunk(stage2: Path) -> None:
+    with pytest.raises(ValueError, match="async_lead 5 must be in"):
+        ProWAMPolicy.from_run(stage2, n_action_steps=4, async_lead=5)
+    with pytest.raises(ValueError, match="async_lead \\+ n_action_steps <= H_a"):
+        ProWAMPolicy.from_run(stage2, n_action_steps=4, async_lead=4)  # TINY_W: H_a = 4
