@@ -73,7 +73,7 @@ def _stage_of(run_dir: Path) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from prowam_data.labels import DatasetError
+    from prowam_data.dataset import DatasetError
     from prowam_model.checkpoint import CheckpointError
     from prowam_model.episodes import DataError
     from prowam_model.text import TextError

@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from prowam_cli._common import EXIT_OK, fail
+from prowam_data.dataset import DatasetError
 from prowam_data.inspect import InspectError, summarize
-from prowam_data.meta import MetaError
 from prowam_data.readers import ReaderError
 
 HELP = "show what a log (topics, types, counts, rates) or a dataset (episodes, features, labels) holds"
@@ -30,7 +30,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         summary = summarize(args.path)
-    except (InspectError, ReaderError, MetaError) as err:
+    except (InspectError, ReaderError, DatasetError) as err:
         return fail(str(err))
     if args.json:
         print(json.dumps(summary, indent=2, sort_keys=True, default=str))

@@ -15,11 +15,11 @@ import sys
 from pathlib import Path
 
 from prowam_cli._common import EXIT_OK, fail
+from prowam_data.dataset import DatasetError
 from prowam_data.fsutil import LockedError
 from prowam_data.kinematics import KinematicsError
-from prowam_data.labels import DatasetError, GateConfig, LabelConfigError, label_gates, load_label_config
+from prowam_data.labels import GateConfig, LabelConfigError, label_gates, load_label_config
 from prowam_data.labels.config import ArmSpec, LabelConfig
-from prowam_data.meta import MetaError
 
 HELP = "interaction-anchor weak labels (gripper, FK height/speed cues) -> prowam.gate_target"
 
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = _with_flags(load_label_config(args.config), args)
         plots = None if args.no_plots else (args.plots or args.dataset.parent / f"{args.dataset.name}.gate_plots")
         report = label_gates(args.dataset, cfg, plots, progress=sys.stderr.isatty(), workers=args.workers)
-    except (DatasetError, LabelConfigError, LockedError, MetaError) as err:
+    except (DatasetError, LabelConfigError, LockedError) as err:
         return fail(str(err))
     except KinematicsError as err:
         return fail(f"{args.dataset}: {err}")

@@ -18,9 +18,9 @@ import dataclasses
 from pathlib import Path
 
 from prowam_cli._common import EXIT_OK, fail
+from prowam_data.dataset import DatasetError
 from prowam_data.fsutil import LockedError
-from prowam_data.labels import DatasetError, PrefixConfig, label_prefix
-from prowam_data.meta import MetaError
+from prowam_data.labels import PrefixConfig, label_prefix
 
 HELP = "instruction-prefix soft targets for semantic progress alignment"
 # prowam_model.text.DEFAULT_TOKENIZER, spelled out: importing that module loads torch, which
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = PrefixConfig(sigma=args.sigma)
         tok = load_tokenizer(args.tokenizer)
         report = label_prefix(args.dataset, tok.tokens, dataclasses.asdict(tok.info), cfg, workers=args.workers)
-    except (DatasetError, TextError, LockedError, MetaError) as err:
+    except (DatasetError, TextError, LockedError) as err:
         return fail(str(err))
     except ValueError as err:
         return fail(f"{args.dataset}: {err}")

@@ -65,8 +65,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from prowam_data.dataset import DatasetError
     from prowam_data.fsutil import LockedError
-    from prowam_data.labels import DatasetError
     from prowam_model.checkpoint import CheckpointError
     from prowam_model.distributed import DistributedError, is_main
     from prowam_model.episodes import DataError

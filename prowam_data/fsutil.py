@@ -1,4 +1,4 @@
-"""Crash-safe file-system steps shared by every writer: one-writer locks and directory swaps."""
+"""Crash-safe file-system steps shared by every writer: one-writer locks, directory swaps, atomic JSON."""
 
 from __future__ import annotations
 
@@ -6,10 +6,12 @@ import contextlib
 import ctypes
 import ctypes.util
 import fcntl
+import json
 import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 _AT_FDCWD = -100
 _RENAME_EXCHANGE = 2
@@ -79,3 +81,10 @@ def replace_dir(new: Path, target: Path, aside: Path) -> None:
     os.replace(target, aside)
     os.replace(new, target)
     shutil.rmtree(aside)
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to a temporary file next to ``path``, then rename it into place."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)

@@ -6,16 +6,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-from prowam_data.meta import read_prowam_meta, repo_id_of
+from prowam_data.dataset import is_dataset, read_prowam_meta, repo_id_of
 from prowam_data.readers import open_log
 
 
 class InspectError(ValueError):
     """A path that is neither a log nor a LeRobot dataset."""
-
-
-def is_dataset(path: Path) -> bool:
-    return (path / "meta" / "info.json").is_file()
 
 
 def log_summary(path: Path) -> dict[str, Any]:

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from prowam_data.constants import ACTION, OBS_IMAGES_PREFIX, PREFIX_MASK, PREFIX_TARGET, PROGRESS_TIME
+from prowam_data.dataset import Dataset
 
 _FRAMES: dict[tuple[object, ...], torch.Tensor] = {}  # decoded, resized frames by (video, mtime, span, size)
 
@@ -46,14 +47,14 @@ def _column(table: object, key: str) -> np.ndarray:
     return values.reshape(len(values), -1)
 
 
-def load_episodes(root: Path, image_key: str | None, image_size: tuple[int, int]) -> list[EpisodeData]:
-    """Every episode of ``root`` with its frames decoded once (one pass per video)."""
-    from lerobot.datasets.video_utils import decode_video_frames
+def load_episodes(root: Path | Dataset, image_key: str | None, image_size: tuple[int, int]) -> list[EpisodeData]:
+    """Every episode of ``root`` (a dataset folder, or a ``Dataset`` already open) with its frames decoded
+    once (one pass per video)."""
+    from lerobot.datasets.video_utils import decode_video_frames  # lazy: LeRobot's datasets import in seconds
 
-    from prowam_data.labels.dataset_io import open_dataset
-
-    root = Path(root)
-    ds = open_dataset(root)
+    dataset = root if isinstance(root, Dataset) else Dataset(root)
+    root = dataset.root
+    ds = dataset.lerobot()
     features = ds.meta.features
     missing = [k for k in (PREFIX_TARGET, PREFIX_MASK, PROGRESS_TIME, ACTION) if k not in features]
     if missing:

@@ -52,10 +52,9 @@ from prowam_data.export.ingest import (
     shard_name,
     work_dir_for,
 )
-from prowam_data.fsutil import exclusive_lock
+from prowam_data.fsutil import exclusive_lock, write_json_atomic
 from prowam_data.mapping import Mapping, MappingError
 from prowam_data.mapping.config import parse_mapping
-from prowam_data.meta import write_json_atomic
 
 logger = logging.getLogger(__name__)
 

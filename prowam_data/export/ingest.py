@@ -37,10 +37,9 @@ from prowam_data import __version__
 from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE, PROWAM_META_VERSION
 from prowam_data.export.episode import EpisodeError, iter_frames, read_episode
 from prowam_data.export.lerobot_export import write_episode_dataset
-from prowam_data.fsutil import exclusive_lock, replace_dir
+from prowam_data.fsutil import exclusive_lock, replace_dir, write_json_atomic
 from prowam_data.mapping import Mapping, MappingError
 from prowam_data.mapping.config import NAME_RE
-from prowam_data.meta import write_json_atomic
 from prowam_data.readers import ReaderError, find_logs, open_log
 from prowam_data.sync import SyncError
 

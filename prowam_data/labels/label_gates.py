@@ -32,23 +32,21 @@ from prowam_data.constants import (
     GATE_VALID,
     INTERACTION,
 )
-from prowam_data.fsutil import exclusive_lock
-from prowam_data.kinematics import KinematicsError, Robot, base_pose, ee_positions, ee_speeds, load_robot, robot_names
-from prowam_data.labels.config import ArmSpec, LabelConfig
-from prowam_data.labels.dataset_io import (
+from prowam_data.dataset import (
+    Dataset,
     DatasetError,
-    DatasetInfo,
+    DatasetMeta,
     EpisodeRows,
     feature_info,
-    iter_episodes,
-    read_info,
     require_dataset,
     write_features,
 )
+from prowam_data.fsutil import exclusive_lock
+from prowam_data.kinematics import KinematicsError, Robot, base_pose, ee_positions, ee_speeds, load_robot, robot_names
+from prowam_data.labels.config import ArmSpec, LabelConfig
 from prowam_data.labels.gates import EpisodeLabels, label_episode, perturb
 from prowam_data.labels.timeline import plot_timeline
 from prowam_data.labels.workers import map_ordered
-from prowam_data.meta import read_prowam_meta
 
 logger = logging.getLogger(__name__)
 
@@ -90,11 +88,12 @@ class GateReport:
         return [e for e in self.episodes if e.invalid_reason]
 
 
-def _robot_config(cfg: LabelConfig, root: Path) -> LabelConfig:
+def _robot_config(cfg: LabelConfig, meta: DatasetMeta) -> LabelConfig:
     """Fill the robot from the dataset's prowam metadata where the config names none."""
     if cfg.robot.name or cfg.robot.urdf or (cfg.arms and all(a.name or a.urdf for a in cfg.arms)):
         return cfg
-    meta_robot = read_prowam_meta(root).get("ingest", {}).get("robot", {})
+    root = meta.root
+    meta_robot = meta.prowam.get("ingest", {}).get("robot", {})
     robot = dataclasses.replace(
         cfg.robot,
         name=meta_robot.get("name", "") or "",
@@ -109,7 +108,7 @@ def _robot_config(cfg: LabelConfig, root: Path) -> LabelConfig:
     return dataclasses.replace(cfg, robot=robot)
 
 
-def resolve_arms(cfg: LabelConfig, table: DatasetInfo) -> list[Arm]:
+def resolve_arms(cfg: LabelConfig, table: DatasetMeta) -> list[Arm]:
     state_key = cfg.robot.state_key
     if state_key not in table.features:
         raise DatasetError(
@@ -174,7 +173,7 @@ class _GateWorker:
 _WORKER: _GateWorker | None = None
 
 
-def _init_worker(cfg: LabelConfig, info: DatasetInfo, plots_dir: Path | None) -> None:
+def _init_worker(cfg: LabelConfig, info: DatasetMeta, plots_dir: Path | None) -> None:
     global _WORKER
     arms = resolve_arms(cfg, info)
     _WORKER = _GateWorker(
@@ -238,8 +237,9 @@ def label_gates(
     root = Path(root)
     require_dataset(root)
     with exclusive_lock(root):
-        cfg = _robot_config(cfg, root)
-        info = read_info(root)
+        ds = Dataset(root)  # the metadata, read once for the whole command
+        info = ds.meta
+        cfg = _robot_config(cfg, info)
         arms = resolve_arms(cfg, info)  # here first: a bad robot or state fails before any work
         n, n_arms = info.total_frames, len(arms)
         cols: dict[str, np.ndarray] = {
@@ -252,7 +252,7 @@ def label_gates(
         }
         report = GateReport()
         per_task: dict[str, dict[str, Any]] = {}
-        episodes = iter_episodes(info, [cfg.robot.state_key, cfg.robot.gripper_key])
+        episodes = ds.episodes([cfg.robot.state_key, cfg.robot.gripper_key])
         bar = tqdm(total=n, desc="Labeling", unit="frame", disable=not progress)
         try:
             for rows, res in map_ordered(_label_one, episodes, workers, _init_worker, (cfg, info, plots_dir)):
@@ -303,7 +303,7 @@ def label_gates(
                 dataclasses.asdict(e) | {"plot": Path(e.plot).name if e.plot else ""} for e in report.episodes
             ],
         }
-        write_features(root, {k: (cols[k], infos[k]) for k in cols}, META_KEY, provenance)
+        write_features(info, {k: (cols[k], infos[k]) for k in cols}, META_KEY, provenance)
     return report
 
 

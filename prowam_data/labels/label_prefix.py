@@ -17,8 +17,8 @@ import numpy as np
 
 from prowam_data import __version__
 from prowam_data.constants import PREFIX_MASK, PREFIX_TARGET, PROGRESS_TIME
+from prowam_data.dataset import Dataset, feature_info, write_features
 from prowam_data.fsutil import exclusive_lock
-from prowam_data.labels.dataset_io import feature_info, iter_episodes, read_info, write_features
 from prowam_data.labels.prefix import PrefixConfig, prefix_targets, progress_time
 from prowam_data.labels.workers import map_ordered
 
@@ -60,8 +60,9 @@ def label_prefix(
     root = Path(root)
     cfg = cfg or PrefixConfig()
     with exclusive_lock(root):
-        info = read_info(root)
-        bounds = [(e.start, e.stop, e.task) for e in iter_episodes(info, [])]  # (start, stop, task) per episode
+        ds = Dataset(root)
+        info = ds.meta
+        bounds = [(e.start, e.stop, e.task) for e in ds.episodes([])]  # (start, stop, task) per episode
         tokens = {task: tokenize(task) for task in sorted({task for _, _, task in bounds})}
         empty = [t for t, tok in tokens.items() if not tok]
         if empty:
@@ -85,7 +86,7 @@ def label_prefix(
             "tasks": {task: {"tokens": tok, "num_tokens": len(tok)} for task, tok in tokens.items()},
         }
         write_features(
-            root,
+            info,
             {
                 PROGRESS_TIME: (r, feature_info(1, ["r_t"])),
                 PREFIX_TARGET: (y, feature_info(width, positions)),

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from prowam_data.constants import ACTION, GATE_TARGET, GATE_VALID, OBS_STATE
+from prowam_data.dataset import Dataset
 from prowam_model.episodes import DataError, EpisodeData, load_episodes
 from prowam_model.progress.model import ProgressModel, TaskText, task_text
 from prowam_model.text import text_encoder_for
@@ -104,13 +105,13 @@ def progress_tokens(progress: ProgressModel, ep: EpisodeData, text: TaskText) ->
 
 
 def load_wam_dataset(
-    root: Path, episodes: list[EpisodeData], image_key: str | None, progress: ProgressModel, text: TaskText
+    root: Path | Dataset, episodes: list[EpisodeData], image_key: str | None, progress: ProgressModel, text: TaskText
 ) -> WAMDataset:
-    """``episodes`` (from ``data.load_episodes(root, ...)``) with the columns stage 2 needs and their cached Z_t."""
-    from prowam_data.labels.dataset_io import open_dataset
-
-    root = Path(root)
-    ds = open_dataset(root)
+    """``episodes`` (from ``episodes.load_episodes(root, ...)``) with the columns stage 2 needs and their cached
+    Z_t; ``root`` is a dataset folder or a ``Dataset`` already open."""
+    dataset = root if isinstance(root, Dataset) else Dataset(root)
+    root = dataset.root
+    ds = dataset.lerobot()
     features = ds.meta.features
     missing = [k for k in (GATE_TARGET, GATE_VALID, OBS_STATE) if k not in features]
     if missing:
@@ -248,6 +249,7 @@ def prepare(dataset: Path, p_config: dict[str, Any], progress_model: ProgressMod
     """The dataset with its cached Z_t and the task text, for the SS-DTPE of ``p_config`` (training and eval)."""
     image_size = progress_model.encoder.cfg.image_size
     image_key = p_config.get("image_key") or None
+    dataset = Dataset(dataset)  # opened once for both readers below
     episodes = load_episodes(dataset, image_key, image_size)
     text = task_text(text_encoder_for(p_config), episodes, dataset)
     return load_wam_dataset(dataset, episodes, image_key, progress_model, text), text

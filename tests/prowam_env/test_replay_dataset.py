@@ -21,9 +21,9 @@ SAMPLE = Path(__file__).resolve().parents[2] / "sample_data"
 
 def recorded_actions(dataset: Path) -> dict[int, tuple[int, np.ndarray]]:
     """Per dataset episode: (generator episode index from its source log's name, actions (T, 8))."""
-    from prowam_data.labels.dataset_io import open_dataset
+    from prowam_data.dataset import Dataset
 
-    ds = open_dataset(dataset)
+    ds = Dataset(dataset).lerobot()
     table = ds.hf_dataset.with_format(None)
     ep_col = np.asarray(table["episode_index"])
     actions = np.asarray(table[ACTION], dtype=np.float64)

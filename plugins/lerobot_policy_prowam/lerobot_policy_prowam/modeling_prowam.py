@@ -48,7 +48,7 @@ from torch import Tensor
 
 from lerobot_policy_prowam.configuration_prowam import ProWAMConfig
 from prowam_data.constants import ACTION, GATE_TARGET, GATE_VALID, OBS_STATE
-from prowam_data.labels.dataset_io import open_dataset
+from prowam_data.dataset import Dataset
 from prowam_model.progress.model import ProgressModel, TaskText, build_progress_model, load_progress_run
 from prowam_model.text import text_encoder_for
 from prowam_model.wam.data import prepare, wam_frames
@@ -253,7 +253,7 @@ class ProWAMPolicy(PreTrainedPolicy):
         logger.info("prowam: running the frozen SS-DTPE over every episode of %s (once)", root)
         data, text = prepare(root, p_config, progress)
         self._fit_latents(root, data, [int(i) for i in self.config.progress_config["train_episodes"]])
-        table = open_dataset(root).hf_dataset.with_format(None)
+        table = Dataset(root).lerobot().hf_dataset.with_format(None)
         ep_col = np.asarray(table["episode_index"])
         index_col = np.asarray(table["index"])
         row_of_index = torch.full((int(index_col.max()) + 1,), -1, dtype=torch.long)

@@ -11,7 +11,7 @@ from lerobot_helpers import load
 from sample_episodes import N_TEST_EPISODES
 
 from prowam_cli.main import main
-from prowam_data.labels.dataset_io import iter_episodes, read_info
+from prowam_data.dataset import iter_episodes, read_meta
 
 REPO = Path(__file__).resolve().parents[3]
 LABELS = REPO / "sample_data" / "labels.toml"
@@ -46,7 +46,7 @@ def test_workers_2_equal_serial(sample_dataset: Path, tmp_path: Path) -> None:
 
 def test_iter_episodes_streams_in_small_batches(sample_dataset: Path) -> None:
     """Batches that cut episodes anywhere give the episodes and values LeRobot reads."""
-    info = read_info(sample_dataset)
+    info = read_meta(sample_dataset)
     keys = ["observation.state", "observation.gripper", "not.a.feature"]
     whole = list(iter_episodes(info, keys))
     small = list(iter_episodes(info, keys, batch_rows=7))
