@@ -41,7 +41,7 @@ def backbone_config(
         action_horizon=cfg.action_horizon,
         num_video_frames=1 + 4 * cfg.future_frames,  # Wan's VAE: 4 pixel frames per latent frame
         proprio_dim=state_dim if cfg.use_state else None,
-        progress_dim=progress_dim if cfg.uses_progress else None,
+        progress_dim=progress_dim if cfg.progress_in_context else None,
         variant="action_only" if cfg.variant == "action_only" else "joint",
     )
 
@@ -63,10 +63,6 @@ class FastJointWAM(nn.Module):
         if cfg.uses_progress and cfg.progress_source != "ss_dtpe":
             raise ValueError(
                 f"backbone 'fastwam' supports wam.progress_source 'ss_dtpe' only, got {cfg.progress_source!r}"
-            )
-        if cfg.uses_hpim and cfg.progress_routing != "hpim+context":
-            raise ValueError(
-                f"backbone 'fastwam' supports wam.progress_routing 'hpim+context' only, got {cfg.progress_routing!r}"
             )
         if cfg.uses_hpim and cfg.hpim.path != "action_future":
             raise ValueError(f"backbone 'fastwam' supports hpim.path 'action_future' only, got {cfg.hpim.path!r}")
@@ -150,8 +146,8 @@ class FastJointWAM(nn.Module):
         }
         if self.cfg.use_state:
             sample["proprio"] = batch.state[:, None]  # (B, 1, D_s): LeRobot reads row 0
-        if self.cfg.uses_progress:
-            sample["progress"] = batch.z  # (B, P, D_p)
+        if self.cfg.progress_in_context:
+            sample["progress"] = batch.z  # (B, P, D_p): appended to the text context
         d, logit = self.gate(batch, self.current_tokens(batch.image))
         out = self.backbone.losses(sample, future_bias=self.future_bias(batch.z, d))
         return wam_objective(self.cfg, {"act": out["loss_act"], "vid": out["loss_vid"]}, d, logit, batch)
@@ -177,7 +173,7 @@ class FastJointWAM(nn.Module):
             context_mask,
             action_horizon=self.fcfg.action_horizon,
             num_video_frames=self.fcfg.num_video_frames,
-            progress=batch.z if self.cfg.uses_progress else None,
+            progress=batch.z if self.cfg.progress_in_context else None,
             proprio=batch.state if self.cfg.use_state else None,
             future_bias=self.future_bias(batch.z, d, record),
             num_inference_steps=self.fcfg.num_inference_steps,

@@ -7,10 +7,12 @@ rectified flow matching (``flow.py``) in one Mixture-of-Transformers (``mot.py``
 (``hpim.py``) turns the frozen SS-DTPE progress tokens into an additive bias on the
 action-query -> future-key logits. Variants (``WAMConfig.variant``):
 
-- ``prowam``: joint mask + progress tokens in the context + HPIM modulation (``progress_routing =
-  "hpim"`` keeps Z_t out of the context, the paper's routing: progress only through HPIM);
+- ``prowam``: joint mask + HPIM modulation; with ``progress_routing = "hpim"`` (default, the paper's)
+  Z_t reaches the WAM only through HPIM's gate and relevance, with ``"hpim+context"`` (not in the
+  paper) also as progress tokens in the shared context;
 - ``no_hpim``: the paper's "SS-DTPE only" (progress tokens in the context, no modulation);
-- ``action_only``: as ``no_hpim`` with the action -> future pathway cut (L_vid kept);
+- ``action_only``: the paper's action-only WAM: the action -> future pathway cut, no progress input
+  (L_vid kept);
 - ``joint``: the plain joint WAM (no progress at all).
 """
 
@@ -65,8 +67,8 @@ class WAMConfig:
     variant: str = "prowam"  # one of VARIANTS
     progress_source: str = "ss_dtpe"  # one of PROGRESS_SOURCES ("no SS-DTPE" = stateless; "time-only")
     # prowam variant: where Z_t reaches the WAM. "hpim" (the paper): only through HPIM's gate and relevance;
-    # "hpim+context": also as progress tokens in the shared context (the earlier default here)
-    progress_routing: str = "hpim+context"
+    # "hpim+context": also as progress tokens in the shared context (not in the paper; the earlier default here)
+    progress_routing: str = "hpim"
     use_state: bool = True  # a proprioception token in the context (never into the gate)
     lambda_vid: float = 1.0  # weight of L_vid (eq:wam_loss uses 1)
     mean_episode_length: float = 100.0  # training set's mean length in frames ("time_only"; set by the trainer)
@@ -116,7 +118,8 @@ class WAMConfig:
 
     @property
     def uses_progress(self) -> bool:
-        return self.variant != "joint"
+        """Z_t (or its stand-in) enters the WAM: every variant but the plain joint and the action-only WAM."""
+        return self.variant not in ("joint", "action_only")
 
     @property
     def uses_hpim(self) -> bool:

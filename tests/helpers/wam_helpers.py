@@ -64,11 +64,12 @@ def random_batch(b: int = 3, text_len: int = 6) -> WAMBatch:
     )
 
 
-def random_wam(variant: str = "prowam", **hpim: object) -> JointWAM:
+def random_wam(variant: str = "prowam", progress_routing_context: bool = False, **hpim: object) -> JointWAM:
     """A small seeded JointWAM whose adaLN blocks are open (not the zero start), on random_batch's sizes."""
     cfg = WAMConfig(
         dim=32, heads=2, layers=4, action_horizon=6, future_frames=2, frame_stride=2, image_size=(32, 32),
         latent="pooled_pixels", latent_resolution=8, latent_patch=4, variant=variant,
+        progress_routing="hpim+context" if progress_routing_context else "hpim",
         hpim=HPIMConfig(dim=16, heads=2, **hpim),
     )  # fmt: skip
     torch.manual_seed(4)

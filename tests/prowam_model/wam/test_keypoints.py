@@ -34,7 +34,7 @@ def test_wam_layout_counts_keypoint_tokens_before_the_current_frame() -> None:
     )
     wam = JointWAM(cfg, action_dim=3, state_dim=2, text_dim=6, progress_dim=8, progress_tokens=2)
     layout = wam.layout(text_len=4)
-    assert layout.context == 4 + 1 + 2 + 5 + wam.tokens_per_frame
+    assert layout.context == 4 + 1 + 5 + wam.tokens_per_frame  # text, state, keypoints, O_t (no Z_t: routing "hpim")
     assert layout.current_cols == slice(layout.context - wam.tokens_per_frame, layout.context)
     off = JointWAM(WAMConfig(dim=32, heads=2, layers=3, autoencoder=AutoencoderConfig(token_patch=4)), 3, 2, 6, 8, 2)
     assert off.layout(4).context == layout.context - 5 and off.keypoint_net is None
