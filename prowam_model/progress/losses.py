@@ -123,7 +123,7 @@ def ss_dtpe_loss(parts: dict[str, Tensor], cfg: SSDTPEConfig) -> Tensor:
     terms may be missing.
     """
     terms = (("sem", cfg.use_sem, 1.0), ("ord", cfg.use_ord, cfg.lambda_ord), ("temp", cfg.use_temp, cfg.lambda_temp))
-    total: Tensor | None = None
+    total: Tensor | None = None  # stays None when every objective is off: a zero below
     for name, on, weight in terms:
         if not on:
             continue
@@ -131,5 +131,6 @@ def ss_dtpe_loss(parts: dict[str, Tensor], cfg: SSDTPEConfig) -> Tensor:
             raise ValueError(f"ss_dtpe_loss: use_{name} is on but parts has no {name!r} (got {sorted(parts)})")
         term = weight * parts[name]
         total = term if total is None else total + term
-    assert total is not None  # SSDTPEConfig requires at least one objective
+    if total is None:  # no objective: nothing trains the encoder (the trainer skips its steps)
+        return sum((0.0 * v for v in parts.values()), torch.zeros(()))
     return total

@@ -74,7 +74,9 @@ class SSDTPEConfig:
     tau_c: float = 0.1  # tau_c, InfoNCE temperature
     lambda_ord: float = 0.2  # lambda_ord
     lambda_temp: float = 1.0  # lambda_temp
-    use_sem: bool = True  # objective ablation switches
+    # objective ablation switches; with all three off nothing trains the encoder: stage 1 then writes
+    # its random initialisation (seeded), the paper's "no objective" row
+    use_sem: bool = True
     use_ord: bool = True
     use_temp: bool = True
     delta_neg: int = 8  # Delta_neg: same-episode frames with |k - t| > delta_neg are negatives
@@ -121,11 +123,11 @@ class SSDTPEConfig:
         for name in ("lambda_ord", "lambda_temp", "delta_r"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not (self.use_sem or self.use_ord or self.use_temp):
-            raise ValueError(
-                f"at least one objective must be on, got use_sem={self.use_sem}, "
-                f"use_ord={self.use_ord}, use_temp={self.use_temp}"
-            )
+
+    @property
+    def trains(self) -> bool:
+        """Some objective is on (else the encoder keeps its initialisation)."""
+        return self.use_sem or self.use_ord or self.use_temp
 
     @classmethod
     def cpu_preset(cls, **overrides: Any) -> SSDTPEConfig:

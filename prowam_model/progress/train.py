@@ -418,7 +418,8 @@ def _train(
         logger.info("resumed %s at step %d", run, start)
     if train_cfg.compile:
         raw.compile()  # in place: parameter names (checkpoints) unchanged
-    model = dist.wrap_ddp(raw, dev, static_graph=True)  # static: heads of switched-off objectives stay unused
+    # static: heads of switched-off objectives stay unused; nothing to synchronise when no objective trains
+    model = dist.wrap_ddp(raw, dev, static_graph=True) if model_cfg.trains else raw
     scale = dist.grad_scale()  # DDP averages over ranks; the shares must be summed
 
     def step_fn(step: int) -> tuple[dict[str, Tensor], Tensor]:
@@ -426,9 +427,12 @@ def _train(
         state = window_start_state(raw.encoder, state, step, train_cfg)
         parts, state = window_losses(model, model_cfg, stream.at(step), text, state, dev, train_cfg.precision)
         opt.zero_grad(set_to_none=True)
-        (parts["total"] * scale).backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(raw.parameters(), train_cfg.grad_clip)
-        opt.step()
+        if model_cfg.trains:
+            (parts["total"] * scale).backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(raw.parameters(), train_cfg.grad_clip)
+            opt.step()
+        else:  # every objective off: the encoder keeps its (seeded) initialisation, as the ablation means
+            grad_norm = torch.zeros(())
         sched.step()
         state = state.detach()
         return parts, grad_norm

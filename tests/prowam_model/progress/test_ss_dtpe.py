@@ -248,7 +248,6 @@ def test_none_aggregator_depends_only_on_current_evidence() -> None:
         (dict(mamba_dt_min=0.5, mamba_dt_max=0.1), r"0\.5.*0\.1"),
         (dict(aggregator="gru"), r"gru"),
         (dict(inputs="video"), r"video"),
-        (dict(use_sem=False, use_ord=False, use_temp=False), r"use_sem=False.*use_temp=False"),
         (dict(tau_p=0.0), r"tau_p.*0\.0"),
         (dict(progress_tokens=0), r"progress_tokens.*0"),
         (dict(prefix_dim=0), r"prefix_dim.*0"),

@@ -321,3 +321,20 @@ def test_committed_configs_load() -> None:
     assert (paper_model.hidden, paper_model.heads, paper_model.progress_tokens) == (256, 8, 8)
     assert (paper_model.mamba_state, paper_model.mamba_conv, paper_model.mamba_expand) == (16, 4, 2)
     assert (paper_model.tau_p, paper_model.lambda_ord, paper_train.lr) == (0.1, 0.2, 1e-4)
+
+
+def test_all_objectives_off_keeps_the_random_initialisation(labeled: Path, tmp_path: Path) -> None:
+    """The paper's "no objective" row: nothing trains the encoder, so every checkpoint holds the seeded
+    initialisation; with an objective on the same seed moves the weights."""
+    off = dataclasses.replace(TINY, use_sem=False, use_ord=False, use_temp=False)
+    assert not off.trains and TINY.trains
+    train_progress(labeled, tmp_path / "off", off, TINY_TRAIN)
+    train_progress(labeled, tmp_path / "on", TINY, TINY_TRAIN)
+    ckpts = tmp_path / "off" / "checkpoints"
+    first = load_file(ckpts / "000003" / "pretrained_model" / "model.safetensors")
+    last = load_file(ckpts / "000006" / "pretrained_model" / "model.safetensors")
+    trained = load_file(tmp_path / "on" / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
+    assert all(torch.equal(first[k], last[k]) for k in first)
+    assert any(not torch.equal(last[k], trained[k]) for k in last)
+    rows = [json.loads(line) for line in (tmp_path / "off" / "log.jsonl").read_text().splitlines()]
+    assert all(r["total"] == 0.0 and r["grad_norm"] == 0.0 for r in rows)
