@@ -4,6 +4,11 @@ The reader is read twice: once for every numeric stream and the image stamps
 (nothing but stamps of images is kept), then once more for the image topics,
 where only the images picked for the grid are decoded (see :func:`iter_frames`).
 Memory is therefore bounded by the numeric data plus a few images per camera.
+
+A feature with several sources gets one stream per source, each synchronised and
+checked for staleness on its own, and their values are concatenated in order on the
+grid. ``window`` (receive times ``[start, end)``) cuts one demonstration out of a log
+that holds several.
 """
 
 from __future__ import annotations
@@ -112,11 +117,11 @@ class _NumericCollector:
         self.t_ns.append(self._stamp(rec))
         self.rows.append(values)
 
-    def stream(self, mapping: Mapping) -> Stream:
+    def stream(self, mapping: Mapping, key: str) -> Stream:
         values = np.stack(self.rows) if self.rows else np.zeros((0, 0))
         return Stream(
-            key=self.feat.key,
-            topic=self.feat.topic,
+            key=key,
+            topic=self.feat.stream,
             t_ns=np.asarray(self.t_ns, dtype=np.int64),
             values=values,
             interpolation=self.feat.interpolation,
@@ -136,6 +141,7 @@ class Episode:
     image_index: dict[str, np.ndarray]  # camera feature -> int64 (K,) source message index
     report: SyncReport
     action_source: str
+    window: tuple[int, int] | None = None  # receive-time span [start, end) cut from the log
 
     @property
     def num_frames(self) -> int:
@@ -152,47 +158,72 @@ def _task_text(reader: LogReader, mapping: Mapping, strings: list[StringRecord])
                     "%s: %s carries %d different texts; using the first", reader.path, task.topic, len(set(texts))
                 )
             return texts[0]
-    elif task.source == "metadata":
+    elif task.source in ("metadata", "attribute"):
         text = reader.metadata().get(task.key, "").strip()
         if text:
             return text
     if task.text:
         return task.text
-    where = f"topic {task.topic}" if task.source == "topic" else f"metadata key {task.key!r}"
+    where = f"topic {task.topic}" if task.source == "topic" else f"{task.source} key {task.key!r}"
     raise EpisodeError(f"no task text: {where} is empty and [task] text gives no fallback")
 
 
-def read_episode(reader: LogReader, mapping: Mapping) -> Episode:
-    """First pass over a log: every mapped stream, synchronised onto the grid."""
+def stream_key(feat: FeatureMap, i: int) -> str:
+    """The sync report's name of source ``i`` of ``feat`` (the feature key when it has one)."""
+    return feat.key if not feat.sources else f"{feat.key}[{i}]"
+
+
+def in_window(rec: Record, window: tuple[int, int] | None) -> bool:
+    return window is None or window[0] <= rec.t_ns < window[1]
+
+
+def _task_strings(strings: list[StringRecord], window: tuple[int, int] | None) -> list[StringRecord]:
+    """The task texts of one demonstration: the last one sent before it starts, then those inside it."""
+    if window is None:
+        return strings
+    before = [s for s in strings if s.t_ns < window[0]]
+    inside = [s for s in strings if in_window(s, window)]
+    return before[-1:] + inside
+
+
+def read_episode(reader: LogReader, mapping: Mapping, window: tuple[int, int] | None = None) -> Episode:
+    """First pass over a log: every mapped stream, synchronised onto the grid.
+
+    ``window``: only records received in ``[start, end)`` (one demonstration of several).
+    """
     numeric = [f for f in mapping.features if not f.is_image and not f.derive]
     cameras = [f for f in mapping.features if f.is_image]
-    collectors: dict[str, list[_NumericCollector]] = {}
+    collectors: dict[str, list[tuple[str, _NumericCollector]]] = {}  # stream -> (sync key, collector)
     for f in numeric:
-        collectors.setdefault(f.topic, []).append(_NumericCollector(f, mapping.stamp_of(f)))
-    image_t: dict[str, list[int]] = {f.topic: [] for f in cameras}
-    image_stamp = {f.topic: mapping.stamp_of(f) for f in cameras}
+        for i, part in enumerate(f.parts):
+            col = _NumericCollector(part, mapping.stamp_of(part))
+            collectors.setdefault(part.stream, []).append((stream_key(f, i), col))
+    image_t: dict[str, list[int]] = {f.stream: [] for f in cameras}
+    image_stamp = {f.stream: mapping.stamp_of(f) for f in cameras}
     strings: list[StringRecord] = []
     counts: dict[str, int] = {}
     for rec in reader.messages(mapping.topics):
+        if mapping.task.source == "topic" and rec.topic == mapping.task.topic:
+            if not isinstance(rec, StringRecord):
+                raise EpisodeError(f"task topic {rec.topic} is not a std_msgs/String topic")
+            strings.append(rec)
+        if not in_window(rec, window):
+            continue
         i = counts.get(rec.topic, 0)
         counts[rec.topic] = i + 1
-        for col in collectors.get(rec.topic, ()):
+        for _, col in collectors.get(rec.topic, ()):
             col.add(rec, i)
         if rec.topic in image_t:
             if not isinstance(rec, ImageRecord):
                 raise EpisodeError(f"{rec.topic} is not an image topic (camera features need Image or CompressedImage)")
             use_header = image_stamp[rec.topic] == "header" and rec.header_t_ns is not None
             image_t[rec.topic].append(rec.header_t_ns if use_header else rec.t_ns)
-        if mapping.task.source == "topic" and rec.topic == mapping.task.topic:
-            if not isinstance(rec, StringRecord):
-                raise EpisodeError(f"task topic {rec.topic} is not a std_msgs/String topic")
-            strings.append(rec)
-    streams = [col.stream(mapping) for cols in collectors.values() for col in cols]
+    streams = [col.stream(mapping, key) for cols in collectors.values() for key, col in cols]
     streams += [
-        Stream(f.key, f.topic, np.asarray(image_t[f.topic], dtype=np.int64), None, "nearest", mapping.staleness_ns(f))
+        Stream(f.key, f.stream, np.asarray(image_t[f.stream], dtype=np.int64), None, "nearest", mapping.staleness_ns(f))
         for f in cameras
     ]
-    task = _task_text(reader, mapping, strings)
+    task = _task_text(reader, mapping, _task_strings(strings, window))
     grid, resampled, report = resample(streams, mapping.fps)
     if report.kept_frames < 2:
         raise SyncError(
@@ -200,10 +231,19 @@ def read_episode(reader: LogReader, mapping: Mapping) -> Episode:
             f"({'; '.join(f'{n} {r}' for r, n in report.dropped.items()) or 'log too short'})"
         )
     by_key: dict[str, Resampled] = {r.key: r for r in resampled}
-    names = {col.feat.key: _value_names(col) for cols in collectors.values() for col in cols}
-    values = {k: r.values.astype(np.float32) for k, r in by_key.items() if r.values is not None}
+    cols_by_key = {key: col for cols in collectors.values() for key, col in cols}
+    values: dict[str, np.ndarray] = {}
+    names: dict[str, list[str]] = {}
+    for f in numeric:
+        keys = [stream_key(f, i) for i in range(len(f.parts))]
+        values[f.key] = np.concatenate([by_key[k].values for k in keys], axis=1).astype(np.float32)  # (K, D)
+        names[f.key] = _feature_names(f, [cols_by_key[k] for k in keys])
     action = mapping.feature(ACTION)
-    action_source = f"topic {action.topic}" if action is not None and action.topic else ""
+    action_source = ""
+    if action is not None and not action.derive:
+        action_source = "topic " + ", ".join(p.stream for p in action.parts)
+        if action.parts[0].dataset:
+            action_source = "dataset " + ", ".join(p.stream for p in action.parts)
     if action is not None and action.derive:
         state = values[OBS_STATE]
         values[ACTION] = np.concatenate([state[1:], state[-1:]], axis=0)  # a_t = s_{t+1}; last frame holds
@@ -218,7 +258,29 @@ def read_episode(reader: LogReader, mapping: Mapping) -> Episode:
         image_index={f.key: by_key[f.key].index for f in cameras},
         report=report,
         action_source=action_source,
+        window=window,
     )
+
+
+def _feature_names(feat: FeatureMap, cols: list[_NumericCollector]) -> list[str]:
+    """Names of a feature's values: each source's own, in order; they must not repeat."""
+    if len(cols) == 1:
+        return _value_names(cols[0])
+    tail = feat.key.rsplit(".", 1)[-1]
+    names: list[str] = []
+    for i, col in enumerate(cols):
+        dim = len(col.rows[0])
+        if col.feat.names or (len(col.names) == dim and all(col.names)):
+            names += _value_names(col)
+        else:
+            names += [f"{tail}_{i}"] if dim == 1 else [f"{tail}_{i}_{j}" for j in range(dim)]
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise EpisodeError(
+            f"{feat.key}: its sources give the value name{'s' if len(twice) > 1 else ''} {', '.join(twice)} "
+            "more than once; set names = [...] on the sources"
+        )
+    return names
 
 
 def _value_names(col: _NumericCollector) -> list[str]:
@@ -226,7 +288,7 @@ def _value_names(col: _NumericCollector) -> list[str]:
     if col.feat.names:
         if len(col.feat.names) != dim:
             raise EpisodeError(
-                f"{col.feat.topic}: names lists {len(col.feat.names)} entries but {col.feat.key} has {dim} values"
+                f"{col.feat.stream}: names lists {len(col.feat.names)} entries but {col.feat.key} has {dim} values"
             )
         return list(col.feat.names)
     if len(col.names) == dim and all(col.names):
@@ -243,12 +305,12 @@ def iter_frames(reader: LogReader, mapping: Mapping, episode: Episode) -> Iterat
     cameras = [f for f in mapping.features if f.is_image]
     wanted: dict[str, dict[int, list[int]]] = {}  # topic -> source index -> frames
     for f in cameras:
-        per = wanted.setdefault(f.topic, {})
+        per = wanted.setdefault(f.stream, {})
         for k, j in enumerate(episode.image_index[f.key].tolist()):
             per.setdefault(j, []).append(k)
     feats_of_topic: dict[str, list[FeatureMap]] = {}
     for f in cameras:
-        feats_of_topic.setdefault(f.topic, []).append(f)
+        feats_of_topic.setdefault(f.stream, []).append(f)
     ready: dict[str, dict[int, np.ndarray]] = {f.key: {} for f in cameras}
     next_k = 0
     counts: dict[str, int] = {}
@@ -261,6 +323,8 @@ def iter_frames(reader: LogReader, mapping: Mapping, episode: Episode) -> Iterat
 
     if cameras:
         for rec in reader.messages(sorted(wanted)):
+            if not in_window(rec, episode.window):
+                continue
             i = counts.get(rec.topic, 0)
             counts[rec.topic] = i + 1
             frames = wanted[rec.topic].get(i)
@@ -269,7 +333,8 @@ def iter_frames(reader: LogReader, mapping: Mapping, episode: Episode) -> Iterat
             assert isinstance(rec, ImageRecord)
             img = decode_image(rec, str(reader.path))
             for f in feats_of_topic[rec.topic]:
-                out = resize_image(img, f.width, f.height) if f.width else img
+                out = flip_image(img, f.flip)
+                out = resize_image(out, f.width, f.height) if f.width else out
                 for k in frames:
                     ready[f.key][k] = out
             while next_k < episode.num_frames and all(next_k in ready[f.key] for f in cameras):
@@ -283,4 +348,15 @@ def iter_frames(reader: LogReader, mapping: Mapping, episode: Episode) -> Iterat
         next_k += 1
 
 
-__all__ = ["Episode", "EpisodeError", "iter_frames", "read_episode"]
+def flip_image(img: np.ndarray, flip: str) -> np.ndarray:
+    """``flip`` = "vertical" (rows reversed), "horizontal" (columns), "both" (180 degrees) or ""."""
+    if flip == "vertical":
+        return np.ascontiguousarray(img[::-1])
+    if flip == "horizontal":
+        return np.ascontiguousarray(img[:, ::-1])
+    if flip == "both":
+        return np.ascontiguousarray(img[::-1, ::-1])
+    return img
+
+
+__all__ = ["Episode", "EpisodeError", "flip_image", "iter_frames", "read_episode"]

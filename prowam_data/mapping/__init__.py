@@ -1,8 +1,10 @@
 """Topic-mapping files: TOML -> validated :class:`Mapping`, and ``--scaffold``."""
 
 from prowam_data.mapping.config import (
+    EpisodeSplit,
     FeatureMap,
     FieldSelector,
+    Hdf5Spec,
     Mapping,
     MappingError,
     RobotSpec,
@@ -13,8 +15,10 @@ from prowam_data.mapping.config import (
 )
 
 __all__ = [
+    "EpisodeSplit",
     "FeatureMap",
     "FieldSelector",
+    "Hdf5Spec",
     "Mapping",
     "MappingError",
     "RobotSpec",
