@@ -48,10 +48,12 @@ from prowam_data.export.ingest import (
     find_inputs,
     finish,
     ingest_one,
+    plan_parts,
     quiet_worker,
     shard_name,
     work_dir_for,
 )
+from prowam_data.export.parts import LogPart, whole
 from prowam_data.fsutil import exclusive_lock
 from prowam_data.mapping import Mapping, MappingError
 from prowam_data.mapping.config import parse_mapping
@@ -128,6 +130,13 @@ def _read_plan(work: Path) -> dict[str, Any]:
     return json.loads(plan_file.read_text())
 
 
+def plan_episodes(plan: dict[str, Any]) -> list[LogPart]:
+    """The episodes a plan holds (plans written before logs could hold several: one per log)."""
+    if "parts" in plan:
+        return [LogPart.from_json(p) for p in plan["parts"]]
+    return [whole(Path(s)) for s in plan["sources"]]
+
+
 def plan_mapping(plan: dict[str, Any]) -> Mapping:
     """The mapping recorded in a plan (its TOML text, so tasks on other machines need no file)."""
     path = Path(plan["mapping_path"])
@@ -145,8 +154,11 @@ def prepare(sources: list[Path], mapping: Mapping, opts: IngestOptions, ex: Exec
     """
     logs = find_inputs(sources, opts)
     work = work_dir_for(opts.out)
+    plan_skipped: list[dict[str, str]] = []
+    parts = plan_parts(logs, mapping, plan_skipped if opts.skip_bad else None)
     plan = {
-        **_plan(logs, mapping),
+        **_plan(logs, mapping, parts),
+        "plan_skipped": plan_skipped,
         "mapping_text": _mapping_text(mapping),
         "repo_id": opts.repo_id,
         "skip_bad": opts.skip_bad,
@@ -157,7 +169,8 @@ def prepare(sources: list[Path], mapping: Mapping, opts: IngestOptions, ex: Exec
     plan_file = work / "plan.json"
     if plan_file.is_file():
         old = json.loads(plan_file.read_text())
-        for key, what in (("sources", "inputs"), ("mapping_sha256", "mapping"), ("repo_id", "--repo-id")):
+        keys = (("sources", "inputs"), ("mapping_sha256", "mapping"), ("repo_id", "--repo-id"), ("parts", "episodes"))
+        for key, what in keys:
             if old.get(key, plan[key]) != plan[key]:  # (a plan of plain --workers has no repo_id)
                 raise IngestError(
                     f"{work}: an earlier run used other {what}; finish it with the same arguments "
@@ -192,7 +205,7 @@ class IngestShards(PipelineStep):
         work = Path(self.work)
         plan = _read_plan(work)
         mapping = plan_mapping(plan)
-        logs = [Path(s) for s in plan["sources"]]
+        logs = plan_episodes(plan)
         shards, failed = work / "shards", work / "failed"
         for index in range(rank, len(logs), world_size):
             if (shards / shard_name(index)).is_dir():
@@ -207,7 +220,7 @@ class IngestShards(PipelineStep):
                     if not plan["skip_bad"]:
                         raise
                     logger.warning("skipping %s", err)
-                    write_json_atomic(record, {"source": str(logs[index]), "error": str(err)})
+                    write_json_atomic(record, {"source": logs[index].name, "error": str(err)})
                     self.stat_update("logs_skipped")
                     continue
             self.stat_update("shards_written")
@@ -246,10 +259,11 @@ def _aggregate_locked(out: Path) -> IngestReport:
     report = IngestReport(out=out)
     plan = _read_plan(work)
     mapping = plan_mapping(plan)
-    logs = plan["sources"]
+    logs = [p.name for p in plan_episodes(plan)]
     shards, failed = work / "shards", work / "failed"
     summaries: dict[int, dict[str, Any]] = {}
     missing: list[str] = []
+    report.skipped += plan.get("plan_skipped", [])
     for index, src in enumerate(logs):
         shard, bad = shards / shard_name(index), failed / f"{shard_name(index)}.json"
         if shard.is_dir():

@@ -12,7 +12,9 @@ Layout while running (``OUT`` is the requested output directory)::
 
 LeRobot's parquet files are invalid until ``finalize()``, so a dataset is never
 resumed in place: each episode is its own finalized shard, and ``--resume`` only
-redoes shards that were not renamed into place. A kill at any point leaves either
+redoes shards that were not renamed into place. A log may hold several episodes
+(``[episodes]`` splits, robomimic demo groups): they are planned first
+(:mod:`prowam_data.export.parts`) and each is a shard of its own, named ``<log>#<k>``. A kill at any point leaves either
 no ``OUT`` or the previous one.
 """
 
@@ -37,11 +39,12 @@ from prowam_data import __version__
 from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE, PROWAM_META_VERSION
 from prowam_data.export.episode import EpisodeError, iter_frames, read_episode
 from prowam_data.export.lerobot_export import write_episode_dataset
+from prowam_data.export.parts import LogPart, log_parts, open_part, whole
 from prowam_data.fsutil import exclusive_lock, replace_dir
 from prowam_data.mapping import Mapping, MappingError
 from prowam_data.mapping.config import NAME_RE
 from prowam_data.meta import write_json_atomic
-from prowam_data.readers import ReaderError, find_logs, open_log
+from prowam_data.readers import ReaderError, find_logs
 from prowam_data.sync import SyncError
 
 logger = logging.getLogger(__name__)
@@ -116,35 +119,35 @@ def shard_name(index: int) -> str:
     return f"{index:06d}"
 
 
-def ingest_one(index: int, source: Path, mapping: Mapping, shards: Path, repo_id: str) -> dict[str, Any]:
-    """Write one log as the finalized shard ``shards/<index>``; returns its summary.
+def ingest_one(index: int, source: Path | LogPart, mapping: Mapping, shards: Path, repo_id: str) -> dict[str, Any]:
+    """Write one episode (a whole log, or one planned part of it) as the finalized shard ``shards/<index>``.
 
-    Raises IngestError naming the log on any bad input; nothing is left behind then.
+    Returns its summary. Raises IngestError naming the episode on any bad input; nothing is left behind then.
     """
+    part = source if isinstance(source, LogPart) else whole(Path(source))
     final = shards / shard_name(index)
     tmp = shards / f"{shard_name(index)}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        digests = file_digests(source)
-        with open_log(source) as reader:
+        digests = file_digests(part.source)
+        with open_part(part, mapping) as reader:
             fmt = reader.format
-            episode = read_episode(reader, mapping)
+            episode = read_episode(reader, mapping, part.window)
             features = write_episode_dataset(
                 tmp, f"{repo_id}_{shard_name(index)}", mapping, episode, iter_frames(reader, mapping, episode)
             )
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise IngestError(f"{source}: {err.strerror or err} ({err.filename or source})") from err
+        raise IngestError(f"{part.name}: {err.strerror or err} ({err.filename or part.source})") from err
     except (ReaderError, EpisodeError, SyncError, MappingError) as err:
         shutil.rmtree(tmp, ignore_errors=True)
-        msg = str(err)
-        raise IngestError(msg if msg.startswith(str(source)) else f"{source}: {msg}") from err
+        raise IngestError(_naming(part, str(err))) from err
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary = {
         "episode_index": index,
-        "source": str(source),
+        "source": part.name,
         "format": fmt,
         "files": digests,
         "task": episode.task,
@@ -154,15 +157,44 @@ def ingest_one(index: int, source: Path, mapping: Mapping, shards: Path, repo_id
         "features": {k: {"shape": list(v["shape"]), "names": v["names"]} for k, v in features.items()},
         "sync": episode.report.to_json(),
     }
+    if part.name != str(part.source):
+        summary["log"] = str(part.source)
+        summary["part"] = {k: v for k, v in part.to_json().items() if k not in ("source", "name") and v is not None}
     write_json_atomic(tmp / SHARD_META, summary)
     os.replace(tmp, final)  # the shard exists only once it is complete
     return summary
 
 
-def _plan(sources: list[Path], mapping: Mapping) -> dict[str, Any]:
+def _naming(part: LogPart, msg: str) -> str:
+    """``msg`` as one line that starts with the episode's name (``<log>#<k>`` for a part)."""
+    log = str(part.source)
+    if msg.startswith(part.name):
+        return msg
+    if msg.startswith(log):
+        return part.name + msg[len(log) :]
+    return f"{part.name}: {msg}"
+
+
+def plan_parts(logs: list[Path], mapping: Mapping, skipped: list[dict[str, str]] | None) -> list[LogPart]:
+    """Every episode of ``logs``; a log that cannot be planned is an IngestError, or (``skipped``) is recorded there."""
+    parts: list[LogPart] = []
+    for log in logs:
+        try:
+            parts += log_parts(log, mapping)
+        except (ReaderError, EpisodeError, SyncError) as err:
+            error = IngestError(_naming(whole(log), str(err)))
+            if skipped is None:
+                raise error from err
+            logger.warning("skipping %s", error)
+            skipped.append({"source": str(log), "error": str(error)})
+    return parts
+
+
+def _plan(sources: list[Path], mapping: Mapping, parts: list[LogPart] | None = None) -> dict[str, Any]:
     return {
         "prowam_version": __version__,
         "sources": [str(s) for s in sources],
+        "parts": [p.to_json() for p in (parts if parts is not None else [whole(s) for s in sources])],
         "mapping_path": str(mapping.path),
         "mapping_sha256": hashlib.sha256(json.dumps(mapping.raw, sort_keys=True, default=str).encode()).hexdigest(),
     }
@@ -173,9 +205,9 @@ def _prepare_work_dir(work: Path, plan: dict[str, Any], resume: bool) -> int:
     plan_file = work / "plan.json"
     if work.exists() and resume and plan_file.exists():
         old = json.loads(plan_file.read_text())
-        for key in ("sources", "mapping_sha256"):
-            if old.get(key) != plan[key]:
-                what = "inputs" if key == "sources" else "mapping"
+        for key in ("sources", "mapping_sha256", "parts"):
+            if old.get(key, plan[key]) != plan[key]:
+                what = {"sources": "inputs", "mapping_sha256": "mapping", "parts": "episodes of the inputs"}[key]
                 raise IngestError(
                     f"{work}: the interrupted run used other {what}; rerun without --resume to start over"
                 )
@@ -199,8 +231,8 @@ def quiet_worker() -> None:
 
 
 def _run_shards(
-    todo: list[tuple[int, Path]], mapping: Mapping, shards: Path, opts: IngestOptions
-) -> Iterator[tuple[int, Path, dict[str, Any] | IngestError]]:
+    todo: list[tuple[int, LogPart]], mapping: Mapping, shards: Path, opts: IngestOptions
+) -> Iterator[tuple[int, LogPart, dict[str, Any] | IngestError]]:
     if opts.workers == 1 or len(todo) <= 1:
         for index, src in todo:
             try:
@@ -251,7 +283,9 @@ def find_inputs(sources: list[Path], opts: IngestOptions) -> list[Path]:
     except ReaderError as err:
         raise IngestError(str(err)) from err
     if not logs:
-        raise IngestError(f"{', '.join(map(str, sources))}: no ROS1 bag, ROS2 bag directory or MCAP file found")
+        raise IngestError(
+            f"{', '.join(map(str, sources))}: no ROS1 bag, ROS2 bag directory or MCAP file found (nor an HDF5 file)"
+        )
     if out.exists() and not opts.overwrite:
         raise IngestError(f"{out}: already exists; pass --overwrite to replace it")
     if out.resolve() in {p.resolve() for p in logs} or any(out.resolve() in p.resolve().parents for p in logs):
@@ -266,13 +300,14 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
     logs = find_inputs(sources, opts)
     report = IngestReport(out=out)
     with exclusive_lock(out):
+        parts = plan_parts(logs, mapping, report.skipped if opts.skip_bad else None)
         work = work_dir_for(out)
-        report.resumed = _prepare_work_dir(work, _plan(logs, mapping), opts.resume)
+        report.resumed = _prepare_work_dir(work, _plan(logs, mapping, parts), opts.resume)
         shards = work / "shards"
         done = {int(p.name): p for p in shards.iterdir() if p.is_dir()}
-        todo = [(i, src) for i, src in enumerate(logs) if i not in done]
+        todo = [(i, part) for i, part in enumerate(parts) if i not in done]
         summaries: dict[int, dict[str, Any]] = {i: json.loads((p / SHARD_META).read_text()) for i, p in done.items()}
-        bar = tqdm(total=len(logs), initial=len(done), desc="Ingesting", unit="episode", disable=not opts.progress)
+        bar = tqdm(total=len(parts), initial=len(done), desc="Ingesting", unit="episode", disable=not opts.progress)
         try:
             for index, src, result in _run_shards(todo, mapping, shards, opts):
                 bar.update(1)
@@ -280,7 +315,7 @@ def ingest(sources: list[Path], mapping: Mapping, opts: IngestOptions) -> Ingest
                     if not opts.skip_bad:
                         raise _failed(result, work) from result
                     logger.warning("skipping %s", result)
-                    report.skipped.append({"source": str(src), "error": str(result)})
+                    report.skipped.append({"source": src.name, "error": str(result)})
                 else:
                     summaries[index] = result
         finally:
@@ -363,4 +398,13 @@ def _check_consistent(summaries: dict[int, dict[str, Any]]) -> None:
             )
 
 
-__all__ = ["IngestError", "IngestOptions", "IngestReport", "find_inputs", "finish", "ingest", "ingest_one"]
+__all__ = [
+    "IngestError",
+    "IngestOptions",
+    "IngestReport",
+    "find_inputs",
+    "finish",
+    "ingest",
+    "ingest_one",
+    "plan_parts",
+]

@@ -1,4 +1,4 @@
-"""Log readers: ROS1 bags, ROS2 bag directories and MCAP files to typed records."""
+"""Log readers: ROS1 bags, ROS2 bag directories, MCAP files and HDF5 episode files to typed records."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ from prowam_data.readers.base import LogReader, open_log
 from prowam_data.readers.convert import SUPPORTED_TYPES, normalize_type, to_record
 from prowam_data.readers.detect import detect_format, find_logs
 from prowam_data.readers.errors import ReaderError
+from prowam_data.readers.hdf5_reader import Hdf5Reader
 from prowam_data.readers.images import ImageDecodeError, decode_image, resize_image
 from prowam_data.readers.mcap_reader import McapLogReader
 from prowam_data.readers.records import (
@@ -22,6 +23,7 @@ from prowam_data.readers.rosbags_reader import RosbagsReader
 __all__ = [
     "SUPPORTED_TYPES",
     "ArrayRecord",
+    "Hdf5Reader",
     "ImageDecodeError",
     "ImageRecord",
     "JointStateRecord",

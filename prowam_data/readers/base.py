@@ -117,11 +117,19 @@ class LogReader(ABC):
         self.close()
 
 
-def open_log(path: Path | str) -> LogReader:
-    """Open a ROS1 bag, rosbag2 directory or MCAP file, recognised by content."""
-    # Imported here: both reader modules import this one.
+def open_log(path: Path | str, demo: str | None = None, rate_hz: float | None = None) -> LogReader:
+    """Open a ROS1 bag, rosbag2 directory, MCAP file or HDF5 episode file, recognised by content.
+
+    HDF5 only: ``demo`` picks a robomimic demo group (default: the first), ``rate_hz`` the
+    recording rate of the rows (default: what the file records).
+    """
+    # Imported here: the reader modules import this one.
+    from prowam_data.readers.hdf5_reader import Hdf5Reader
     from prowam_data.readers.mcap_reader import McapLogReader
     from prowam_data.readers.rosbags_reader import RosbagsReader
 
     path = Path(path)
-    return McapLogReader(path) if detect_format(path) == "mcap" else RosbagsReader(path)
+    fmt = detect_format(path)
+    if fmt == "hdf5":
+        return Hdf5Reader(path, demo=demo, rate_hz=rate_hz)
+    return McapLogReader(path) if fmt == "mcap" else RosbagsReader(path)

@@ -115,6 +115,10 @@ def _scalar(msg: Any, topic: str, t_ns: int) -> ArrayRecord:
     return ArrayRecord(topic, t_ns, None, _floats([get(msg, "data")]))
 
 
+def _bool(msg: Any, topic: str, t_ns: int) -> ArrayRecord:
+    return ArrayRecord(topic, t_ns, None, _floats([1.0 if get(msg, "data") else 0.0]))
+
+
 def _pose_values(pose: Any) -> np.ndarray:
     pos, rot = get(pose, "position"), get(pose, "orientation")
     return _floats([get(pos, "x"), get(pos, "y"), get(pos, "z")] + [get(rot, k) for k in "xyzw"])
@@ -138,6 +142,7 @@ CONVERTERS: dict[str, Callable[[Any, str, int], Record]] = {
     "std_msgs/msg/Float32MultiArray": _multi_array,
     "std_msgs/msg/Float64": _scalar,
     "std_msgs/msg/Float32": _scalar,
+    "std_msgs/msg/Bool": _bool,  # 1.0 / 0.0 (e.g. an [episodes] marker)
     "geometry_msgs/msg/PoseStamped": _pose_stamped,
     "geometry_msgs/msg/Pose": _pose,
 }

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 from prowam_data.readers.errors import ReaderError
 
@@ -13,7 +14,9 @@ log = logging.getLogger(__name__)
 ROS1_MAGIC = b"#ROSBAG V2.0"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
-LOG_SUFFIXES = (".bag", ".mcap")
+HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+HDF5_USERBLOCKS = (512, 1024, 2048, 4096, 8192)  # where the signature sits after a user block
+LOG_SUFFIXES = (".bag", ".mcap", ".hdf5", ".h5")
 
 
 def is_rosbag2_dir(path: Path) -> bool:
@@ -21,7 +24,7 @@ def is_rosbag2_dir(path: Path) -> bool:
 
 
 def detect_format(path: Path | str) -> str:
-    """Return "ros1", "ros2" (a rosbag2 directory) or "mcap", judged by content."""
+    """Return "ros1", "ros2" (a rosbag2 directory), "mcap" or "hdf5", judged by content."""
     path = Path(path)
     if path.is_dir():
         if is_rosbag2_dir(path):
@@ -30,6 +33,7 @@ def detect_format(path: Path | str) -> str:
     try:
         with path.open("rb") as f:
             head = f.read(len(SQLITE_MAGIC))
+            hdf5 = head.startswith(HDF5_MAGIC) or _hdf5_after_userblock(f)
     except FileNotFoundError as err:
         raise ReaderError(f"{path}: no such file or directory") from err
     except OSError as err:
@@ -40,17 +44,27 @@ def detect_format(path: Path | str) -> str:
         return "ros1"
     if head.startswith(MCAP_MAGIC):
         return "mcap"
+    if hdf5:
+        return "hdf5"
     if head.startswith(SQLITE_MAGIC):
         raise ReaderError(
             f"{path}: bare SQLite .db3 file; pass its rosbag2 bag directory (the one with metadata.yaml) instead"
         )
-    raise ReaderError(f"{path}: not a ROS1 bag, ROS2 bag directory or MCAP file")
+    raise ReaderError(f"{path}: not a ROS1 bag, ROS2 bag directory or MCAP file (nor an HDF5 file)")
+
+
+def _hdf5_after_userblock(f: BinaryIO) -> bool:
+    for offset in HDF5_USERBLOCKS:
+        f.seek(offset)
+        if f.read(len(HDF5_MAGIC)) == HDF5_MAGIC:
+            return True
+    return False
 
 
 def find_logs(paths: Sequence[Path]) -> list[Path]:
     """Expand paths into logs: logs are kept, other directories are searched recursively.
 
-    A search lists rosbag2 directories and *.bag / *.mcap files whose content is a log,
+    A search lists rosbag2 directories and *.bag / *.mcap / *.hdf5 / *.h5 files whose content is a log,
     in sorted order, and never descends into a rosbag2 directory.
     """
     found: list[Path] = []

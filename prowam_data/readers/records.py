@@ -77,7 +77,7 @@ class StringRecord(NamedTuple):
 
 
 class ArrayRecord(NamedTuple):
-    """std_msgs/Float64MultiArray, Float32MultiArray, Float64, Float32."""
+    """std_msgs/Float64MultiArray, Float32MultiArray, Float64, Float32, Bool (1.0 / 0.0); HDF5 rows."""
 
     topic: str
     t_ns: int

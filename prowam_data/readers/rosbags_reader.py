@@ -8,16 +8,25 @@ metadata.yaml connections by QoS too, which silently drops every message of bags
 metadata.yaml spells QoS differently from the storage file. Here types are parsed only
 for the topics read, ROS1/ROS2 is decided by content, and each storage file is read on
 its own and merged in time order.
+
+Bags in zstd file mode are decompressed here, not by rosbags (which writes each storage
+file out in full, however large): into a temporary bag directory, in blocks, against the
+decompression limit and the free space (:func:`prowam_data.readers.bounded.decompress_zstd_file`),
+and the directory is removed on close and on every failure. Message-mode bags get the same
+limit per message.
 """
 
 from __future__ import annotations
 
 import heapq
+import shutil
 import struct
+import tempfile
+import weakref
 from collections import defaultdict
 from collections.abc import Iterator
 from functools import partial
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import apsw
 from rosbags.interfaces import Connection, MessageDefinitionFormat
@@ -42,7 +51,13 @@ except ImportError:
     from backports import zstd
 
 from prowam_data.readers.base import LogReader, RawMessage
-from prowam_data.readers.bounded import BoundedPath
+from prowam_data.readers.bounded import (
+    BoundedPath,
+    DecompressionLimitError,
+    decompress_zstd_bytes,
+    decompress_zstd_file,
+    max_decompressed_bytes,
+)
 from prowam_data.readers.errors import ReaderError, brief
 
 # Used for rosbag2 topics whose storage carries no message definition (Humble and older).
@@ -109,20 +124,31 @@ class RosbagsReader(LogReader):
         self._ros1 = self.path.is_file()
         self._listing: dict[str, tuple[str, int]] = {}  # metadata.yaml only: topic -> (type, count)
         self._undecodable = ""  # why no message can be decoded (then only topics() works)
+        self._unzipped = None if self._ros1 else self._unzip_storage()  # zstd file mode: decompressed copy
         try:
             # BoundedPath: reads stop at the end of the file whatever a length field says
-            self._bag: Reader1 | Reader2 | None = (Reader1 if self._ros1 else Reader2)(BoundedPath(self.path))
+            bag_path = BoundedPath(self._unzipped or self.path)
+            self._bag: Reader1 | Reader2 | None = (Reader1 if self._ros1 else Reader2)(bag_path)
             self._bag.open()
         except Reader2Error as err:
             if "Serialization format" not in str(err) or not self._read_listing():
+                self._remove_unzipped()
                 raise ReaderError(f"{self.path}: bad rosbag2 bag (rosbags: {brief(err)})") from err
             self._bag = None  # a bag in a serialization rosbags cannot decode: list it, do not read it
             self._undecodable = brief(err)
         except self._corrupt_errors as err:
+            self._remove_unzipped()
             kind = "truncated, unindexed or corrupt ROS1 bag" if self._ros1 else "bad rosbag2 bag"
             raise ReaderError(f"{self.path}: {kind} (rosbags: {type(err).__name__}: {brief(err)})") from err
+        except BaseException:
+            self._remove_unzipped()
+            raise
         if self._bag is not None:
-            self._check_connections()
+            try:
+                self._check_connections()
+            except BaseException:
+                self._remove_unzipped()
+                raise
         if self._ros1:
             self.format = "ros1"
         else:
@@ -130,6 +156,64 @@ class RosbagsReader(LogReader):
             self.format = f"ros2-{info['rosbag2_bagfile_information']['storage_identifier']}"
         self._times: dict[str, tuple[int, int]] | None = None
         self._closed = False
+
+    def _unzip_storage(self) -> Path | None:
+        """A bag in zstd file mode: a temporary copy with its storage files decompressed (bounded).
+
+        None for other bags, and for bags whose metadata.yaml cannot say (rosbags reports those).
+        """
+        try:
+            info = YAML(typ="safe").load((self.path / "metadata.yaml").read_text())
+            meta = dict(info["rosbag2_bagfile_information"])
+            mode = str(meta.get("compression_mode", "") or "").lower()
+            fmt = str(meta.get("compression_format", "") or "").lower()
+            names = [PurePath(str(p)).name for p in meta["relative_file_paths"]]
+        except Exception:  # noqa: BLE001 - any broken metadata: rosbags' own open reports it
+            return None
+        if mode != "file" or fmt != "zstd":
+            return None
+        tmp = Path(tempfile.mkdtemp(prefix="prowam-zstd-"))
+        self._tmp_finalizer = weakref.finalize(self, shutil.rmtree, tmp, True)
+        try:
+            limit, total, plain = max_decompressed_bytes(), 0, []
+            for name in names:
+                src = self.path / name
+                if not src.is_file():
+                    raise ReaderError(f"{self.path}: storage file {name} of metadata.yaml is missing")
+                plain.append(Path(name).stem if name.endswith(".zstd") else f"{name}.plain")
+                total += decompress_zstd_file(src, tmp / plain[-1], limit, total)
+            meta["compression_mode"] = ""
+            meta["compression_format"] = ""
+            meta["relative_file_paths"] = plain
+            if isinstance(meta.get("files"), list):
+                meta["files"] = [
+                    {**f, "path": plain[i]} if isinstance(f, dict) and i < len(plain) else f
+                    for i, f in enumerate(meta["files"])
+                ]
+            with (tmp / "metadata.yaml").open("w") as fh:
+                YAML(typ="safe").dump({**info, "rosbag2_bagfile_information": meta}, fh)
+        except DecompressionLimitError as err:
+            self._remove_unzipped(tmp)
+            raise ReaderError(f"{self.path}: {err}") from err
+        except (zstd.ZstdError, EOFError) as err:
+            self._remove_unzipped(tmp)
+            raise ReaderError(f"{self.path}: bad zstd storage file ({type(err).__name__}: {brief(err)})") from err
+        except OSError as err:
+            self._remove_unzipped(tmp)
+            raise ReaderError(
+                f"{self.path}: cannot decompress the storage files into {tmp.parent} ({err.strerror or brief(err)})"
+            ) from err
+        except BaseException:
+            self._remove_unzipped(tmp)
+            raise
+        return tmp
+
+    def _remove_unzipped(self, tmp: Path | None = None) -> None:
+        finalizer = getattr(self, "_tmp_finalizer", None)
+        if finalizer is not None:
+            finalizer()  # removes the directory once, now
+        elif tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
 
     @property
     def _corrupt_errors(self) -> tuple[type[BaseException], ...]:
@@ -220,10 +304,13 @@ class RosbagsReader(LogReader):
                 if (picked := [c for c in conns if c.owner is storage])
             ]
             unzip = self._bag.compression_mode == "message"
+            limit = max_decompressed_bytes() if unzip else 0
             for conn, t_ns, data in heapq.merge(*streams, key=lambda m: m[1]):
                 if type(t_ns) is not int:
                     raise ReaderError(f"{self.path}: message on {conn.topic} has a non-integer timestamp {t_ns!r}")
-                yield conn, t_ns, zstd.decompress(data) if unzip else data
+                yield conn, t_ns, decompress_zstd_bytes(data, limit, f"a message on {conn.topic}") if unzip else data
+        except DecompressionLimitError as err:
+            raise ReaderError(f"{self.path}: {err}") from err
         except self._corrupt_errors as err:
             raise ReaderError(
                 f"{self.path}: cannot read messages (rosbags: {type(err).__name__}: {brief(err)})"
@@ -263,5 +350,8 @@ class RosbagsReader(LogReader):
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            if self._bag is not None:
-                self._bag.close()
+            try:
+                if self._bag is not None:
+                    self._bag.close()
+            finally:
+                self._remove_unzipped()

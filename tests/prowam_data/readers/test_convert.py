@@ -21,7 +21,7 @@ def test_normalize_type() -> None:
     assert normalize_type("sensor_msgs/JointState") == "sensor_msgs/msg/JointState"
     assert normalize_type("sensor_msgs/msg/JointState") == "sensor_msgs/msg/JointState"
     assert normalize_type("test_msgs/srv/BasicTypes_Event") == "test_msgs/srv/BasicTypes_Event"
-    assert len(SUPPORTED_TYPES) == 10
+    assert len(SUPPORTED_TYPES) == 11  # std_msgs/Bool joined for [episodes] markers
 
 
 def test_get_reads_attributes_and_keys() -> None:
