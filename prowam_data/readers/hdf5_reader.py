@@ -18,7 +18,8 @@ Every dataset of the episode group whose rows are numbers or images is a "topic"
 its path: ``/observations/qpos`` (act, from the root) or ``obs/agentview_rgb`` (robomimic,
 relative to the demo group). Rows carry no stamps: row ``k`` gets ``t_ns = k * 1e9 / rate``
 (the ``rate_hz`` given, else the file's own). Numeric rows become ``ArrayRecord``s (values
-flattened), image rows ``ImageRecord``s (``rgb8`` / ``mono8`` / ``jpeg``).
+flattened), image rows ``ImageRecord``s (``rgb8`` / ``mono8``, or ``cv2jpeg``: ALOHA's JPEGs decode to
+the arrays the recorder encoded, as ACT's own loader reads them).
 
 Sizes are checked before any row is read: an episode whose datasets declare more than the
 decompression limit (see :mod:`prowam_data.readers.bounded`), a row or a compressed chunk
@@ -41,6 +42,7 @@ import numpy as np
 from prowam_data.readers.base import LogReader, RawMessage
 from prowam_data.readers.bounded import max_decompressed_bytes
 from prowam_data.readers.errors import ReaderError, brief
+from prowam_data.readers.images import CV2_JPEG
 from prowam_data.readers.records import ArrayRecord, ImageRecord, Record, TopicInfo
 
 NS_PER_S = 1_000_000_000
@@ -368,7 +370,7 @@ class Hdf5Reader(LogReader):
             return ArrayRecord(d.name, t_ns, None, np.asarray(row, dtype=np.float64).reshape(-1))
         if d.kind == "jpeg":
             data = np.ascontiguousarray(row[: int(jpeg_len[d.name][k])]).tobytes()
-            return ImageRecord(d.name, t_ns, None, "jpeg", 0, 0, 0, data)
+            return ImageRecord(d.name, t_ns, None, CV2_JPEG, 0, 0, 0, data)
         h, w = int(row.shape[0]), int(row.shape[1])
         channels = int(row.shape[2]) if row.ndim == 3 else 1
         data = np.ascontiguousarray(row).tobytes()

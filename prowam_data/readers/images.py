@@ -8,6 +8,9 @@ import numpy as np
 from prowam_data.readers.errors import ReaderError, brief
 from prowam_data.readers.records import ImageRecord
 
+# ALOHA's recorder JPEG-encodes its RGB arrays with cv2.imencode (which takes them for BGR) and ACT
+# reads them back with cv2.imdecode: such images decode to the arrays as recorded, channels unswapped.
+CV2_JPEG = "cv2jpeg"
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
 # OpenCV allocates the picture a JPEG / PNG header declares before decoding it (up to 2**30
 # pixels), so a few corrupt bytes could claim gigabytes; larger than this is refused.
@@ -51,7 +54,7 @@ def decode_image(rec: ImageRecord, path_hint: str = "") -> np.ndarray:
         where = f"{path_hint}: " if path_hint else ""
         return ImageDecodeError(f"{where}{rec.topic} at t_ns={rec.t_ns}: {problem}")
 
-    if rec.encoding in ("jpeg", "png"):
+    if rec.encoding in ("jpeg", "png", CV2_JPEG):
         if not rec.data:
             raise fail(f"empty {rec.encoding} data")
         size = declared_size(rec.data)
@@ -63,6 +66,8 @@ def decode_image(rec: ImageRecord, path_hint: str = "") -> np.ndarray:
             raise fail(f"corrupt {rec.encoding} data ({len(rec.data)} bytes): {brief(err)}") from err
         if bgr is None:
             raise fail(f"corrupt {rec.encoding} data ({len(rec.data)} bytes)")
+        if rec.encoding == CV2_JPEG:  # the channels as they were given to cv2.imencode
+            return bgr
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     channels = _CHANNELS.get(rec.encoding)
     if channels is None:

@@ -59,7 +59,8 @@ class ImageRecord(NamedTuple):
     topic: str
     t_ns: int
     header_t_ns: int | None
-    # "jpeg", "png" (compressed) or a raw encoding: "rgb8", "bgr8", "rgba8", "bgra8", "mono8"
+    # "jpeg", "png", "cv2jpeg" (compressed; see images.CV2_JPEG)
+    # or a raw encoding: "rgb8", "bgr8", "rgba8", "bgra8", "mono8"
     encoding: str
     width: int  # 0 for compressed images (known only after decoding)
     height: int
