@@ -40,7 +40,7 @@ import h5py
 import numpy as np
 
 from prowam_data.readers.base import LogReader, RawMessage
-from prowam_data.readers.bounded import max_decompressed_bytes
+from prowam_data.readers.bounded import DecompressionLimitError, max_decompressed_bytes
 from prowam_data.readers.errors import ReaderError, brief
 from prowam_data.readers.images import CV2_JPEG
 from prowam_data.readers.records import ArrayRecord, ImageRecord, Record, TopicInfo
@@ -296,7 +296,10 @@ class Hdf5Reader(LogReader):
         return self._rows(sets, jpeg_len)
 
     def _check_sizes(self, sets: list[Hdf5Dataset]) -> None:
-        limit = max_decompressed_bytes()
+        try:
+            limit = max_decompressed_bytes()
+        except DecompressionLimitError as err:
+            raise ReaderError(f"{self.path}: {err}") from err
         for d in sets:
             if d.row_bytes > MAX_ROW_BYTES:
                 raise ReaderError(f"{self.path}: {d.name} rows are {d.row_bytes} bytes each (limit {MAX_ROW_BYTES})")
