@@ -1,7 +1,8 @@
-"""``prowam ingest``: ROS1 bags, ROS2 bags and MCAP files -> a LeRobot v3.0 dataset.
+"""``prowam ingest``: ROS1 bags, ROS2 bags, MCAP files and HDF5 episode files -> a LeRobot v3.0 dataset.
 
 Usage examples:
     prowam ingest --scaffold episode_000.bag > mapping.toml
+    prowam ingest --scaffold episode_0.hdf5 > mapping.toml      # ACT / ALOHA, robomimic / LIBERO
     prowam ingest sample_data/mcap --mapping sample_data/mapping.toml --out runs/sample/dataset
     prowam ingest logs/ --mapping m.toml --out ds --workers 4 --skip-bad
     prowam ingest logs/ --mapping m.toml --out ds --resume      # after an interrupted run
@@ -24,7 +25,7 @@ from prowam_data.mapping import MappingError, load_mapping
 from prowam_data.mapping.scaffold import scaffold_mapping
 from prowam_data.readers import ReaderError, open_log
 
-HELP = "ROS1 / ROS2 (sqlite3, mcap) bags and MCAP files -> LeRobot v3.0 dataset"
+HELP = "ROS1 / ROS2 (sqlite3, mcap) bags, MCAP files and HDF5 episode files -> LeRobot v3.0 dataset"
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -39,7 +40,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         nargs="*",
         type=Path,
         metavar="SRC",
-        help="log files or directories (each log is one episode; directories are searched)",
+        help="log files or directories (directories are searched); each log is one episode, unless the "
+        "mapping's [episodes] splits it or it is an HDF5 file of several demos",
     )
     p.add_argument("--mapping", type=Path, metavar="MAPPING.toml", help="topic-to-feature mapping (required)")
     p.add_argument("--out", type=Path, metavar="DATASET_DIR", help="output dataset directory (required)")

@@ -3,6 +3,7 @@
 Usage examples:
     prowam inspect sample_data/ros1/episode_000.bag
     prowam inspect runs/sample/dataset --json
+    prowam inspect episode_0.hdf5          # ACT / ALOHA or robomimic / LIBERO HDF5 file
 """
 
 from __future__ import annotations
@@ -22,7 +23,12 @@ HELP = "show what a log (topics, types, counts, rates) or a dataset (episodes, f
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("inspect", help=HELP, description=HELP)
-    p.add_argument("path", type=Path, metavar="PATH", help="a log file, a ROS2 bag directory or a dataset directory")
+    p.add_argument(
+        "path",
+        type=Path,
+        metavar="PATH",
+        help="a log file, a ROS2 bag directory, an HDF5 episode file or a dataset directory",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(run=run)
 

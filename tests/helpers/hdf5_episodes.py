@@ -123,6 +123,8 @@ def write_robomimic(
             obs.create_dataset("joint_states", data=arrays["obs/joint_states"])
             obs.create_dataset("gripper_states", data=arrays["obs/gripper_states"])
             obs.create_dataset("agentview_rgb", data=upright[:, ::-1], compression="gzip", chunks=(2, HEIGHT, WIDTH, 3))
+            wrist = np.stack([image(k, d + 5) for k in range(steps)])[:, ::-1]
+            obs.create_dataset("eye_in_hand_rgb", data=wrist, compression="gzip", chunks=(2, HEIGHT, WIDTH, 3))
             g.create_dataset("actions", data=arrays["actions"])
             g.create_dataset("rewards", data=np.zeros(steps))
             g.create_dataset("dones", data=np.eye(1, steps, steps - 1, dtype=np.uint8).reshape(-1))
