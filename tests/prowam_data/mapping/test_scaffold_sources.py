@@ -55,7 +55,7 @@ def test_hdf5_scaffold_ingests_as_it_is(tmp_path: Path, layout: str, capsys: pyt
     m = parse_mapping(tomllib.loads(text), Path("scaffold.toml"))
     assert m.feature("observation.state") is not None and m.feature("action") is not None
     cams = [f for f in m.features if f.is_image]
-    assert len(cams) == (1 if layout == "robomimic" else 2)
+    assert len(cams) == 2  # robomimic: agentview and eye_in_hand; ACT: left_wrist and top
     assert all(f.flip == ("vertical" if layout == "robomimic" else "") for f in cams)
     out = ingest_scaffold(src, text, tmp_path, capsys)
     info = json.loads((out / "meta" / "info.json").read_text())
