@@ -120,3 +120,14 @@ def test_resume_counts_episodes_of_one_log(tmp_path: Path, capsys: pytest.Captur
     assert rc == 0, printed.err
     assert "3 episodes" in printed.out and "(2 episodes resumed)" in printed.out
     assert [e["source"] for e in episodes(out)] == [f"{log}#{k}" for k in range(3)]
+
+
+def test_split_log_with_datatrove_tasks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Each demonstration is a unit of work of the tasks: the same three episodes, in log order."""
+    log = write(tmp_path, string_markers(), {"/demo": "std_msgs/msg/String"})
+    text = MAPPING + '[episodes]\nsplit = "topic"\ntopic = "/demo"\n'
+    rc, _, _, out = run(log, text, tmp_path, "--executor", "local", "--tasks", "2", "--workers", "1")
+    assert rc == 0, capsys.readouterr().err
+    eps = episodes(out)
+    assert [e["source"] for e in eps] == [f"{log}#{k}" for k in range(3)]
+    assert [e["episode_index"] for e in eps] == [0, 1, 2]
