@@ -94,13 +94,28 @@ def work_dir_for(out: Path) -> Path:
     return out.parent / f".{out.name}.prowam-ingest"
 
 
+_DIGESTS: dict[tuple[str, tuple[tuple[str, int, int], ...]], list[dict[str, Any]]] = {}
+
+
 def file_digests(log: Path) -> list[dict[str, Any]]:
-    """sha256 and size of a log file, or of every file of a bag directory."""
+    """sha256 and size of a log file, or of every file of a bag directory.
+
+    Remembered per process while the files' sizes and mtimes stay the same: the episodes
+    cut from one log (HDF5 demos, split demonstrations) hash it once.
+    """
     files = sorted(p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
+    files = [p for p in files if not p.name.endswith(("-wal", "-shm"))]  # sqlite side files come and go
+    stats = tuple((str(p), (st := p.stat()).st_size, st.st_mtime_ns) for p in files)
+    key = (str(log), stats)
+    if key not in _DIGESTS:
+        _DIGESTS.clear()  # one log at a time: its parts follow one another
+        _DIGESTS[key] = _file_digests(log, files)
+    return [dict(d) for d in _DIGESTS[key]]
+
+
+def _file_digests(log: Path, files: list[Path]) -> list[dict[str, Any]]:
     out = []
     for p in files:
-        if p.name.endswith(("-wal", "-shm")):  # sqlite side files come and go
-            continue
         h = hashlib.sha256()
         with p.open("rb") as fh:
             for block in iter(lambda fh=fh: fh.read(1 << 20), b""):

@@ -21,7 +21,7 @@ RawMessage = tuple[str, str, int, Callable[[], Any]]
 class LogReader(ABC):
     """An open log: topic listing, metadata and records in receive-time order.
 
-    ``format`` is "ros1", "ros2-sqlite3", "ros2-mcap" or "mcap".
+    ``format`` is "ros1", "ros2-sqlite3", "ros2-mcap", "mcap", "hdf5-act" or "hdf5-robomimic".
     """
 
     path: Path
