@@ -53,6 +53,12 @@ def detect_format(path: Path | str) -> str:
     raise ReaderError(f"{path}: not a ROS1 bag, ROS2 bag directory or MCAP file (nor an HDF5 file)")
 
 
+def _episode_file(path: Path) -> bool:
+    from prowam_data.readers.hdf5_reader import known_layout  # (that module imports this one)
+
+    return bool(known_layout(path))
+
+
 def _hdf5_after_userblock(f: BinaryIO) -> bool:
     for offset in HDF5_USERBLOCKS:
         f.seek(offset)
@@ -64,7 +70,8 @@ def _hdf5_after_userblock(f: BinaryIO) -> bool:
 def find_logs(paths: Sequence[Path]) -> list[Path]:
     """Expand paths into logs: logs are kept, other directories are searched recursively.
 
-    A search lists rosbag2 directories and *.bag / *.mcap / *.hdf5 / *.h5 files whose content is a log,
+    A search lists rosbag2 directories and *.bag / *.mcap / *.hdf5 / *.h5 files whose content is a log
+    (HDF5: in the ACT or robomimic layout; other HDF5 files, e.g. weights, are skipped),
     in sorted order, and never descends into a rosbag2 directory.
     """
     found: list[Path] = []
@@ -88,9 +95,12 @@ def _search(directory: Path) -> list[Path]:
             found += _search(child)
         elif child.suffix in LOG_SUFFIXES:
             try:
-                detect_format(child)
+                fmt = detect_format(child)
             except ReaderError as err:
                 log.warning("skipping %s", err)
+                continue
+            if fmt == "hdf5" and not _episode_file(child):
+                log.warning("skipping %s: HDF5 file in neither the ACT nor the robomimic layout", child)
                 continue
             found.append(child)
     return found

@@ -52,6 +52,7 @@ READ_BLOCK_BYTES = 32 << 20  # rows read from a dataset at once
 # What h5py raises on damaged files and objects (it maps HDF5's errors onto these).
 _H5_ERRORS = (OSError, KeyError, ValueError, RuntimeError, TypeError, IndexError, AttributeError)
 _IMAGE_CHANNELS = {1: "mono8", 3: "rgb8", 4: "rgba8"}
+JPEG_END = b"\xff\xd9"  # EOI: where each image of a padded JPEG row ends
 
 
 class Hdf5Dataset(NamedTuple):
@@ -111,6 +112,15 @@ def _flatten(prefix: str, value: Any, out: dict[str, str]) -> None:
         if isinstance(parsed, dict):
             for k, v in parsed.items():
                 _flatten(f"{prefix}.{k}", v, out)
+
+
+def known_layout(path: Path) -> str:
+    """The file's layout ("act" or "robomimic"); "" when h5py cannot open it or it has neither."""
+    try:
+        with h5py.File(path, "r") as f:
+            return _layout(f)
+    except (ReaderError, *_H5_ERRORS):
+        return ""
 
 
 def _layout(f: h5py.File) -> str:
@@ -373,6 +383,8 @@ class Hdf5Reader(LogReader):
             return ArrayRecord(d.name, t_ns, None, np.asarray(row, dtype=np.float64).reshape(-1))
         if d.kind == "jpeg":
             data = np.ascontiguousarray(row[: int(jpeg_len[d.name][k])]).tobytes()
+            if not data.endswith(JPEG_END):  # compress_len rows in another camera order: the padded row decodes too
+                data = np.ascontiguousarray(row).tobytes()
             return ImageRecord(d.name, t_ns, None, CV2_JPEG, 0, 0, 0, data)
         h, w = int(row.shape[0]), int(row.shape[1])
         channels = int(row.shape[2]) if row.ndim == 3 else 1
@@ -404,4 +416,4 @@ class Hdf5Reader(LogReader):
             self._file.close()
 
 
-__all__ = ["Hdf5Dataset", "Hdf5Reader", "natural_key"]
+__all__ = ["Hdf5Dataset", "Hdf5Reader", "known_layout", "natural_key"]

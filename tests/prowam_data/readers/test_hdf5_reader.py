@@ -169,3 +169,27 @@ def test_gzip_bomb_is_refused_before_reading(tmp_path: Path, monkeypatch: pytest
     with open_log(path, rate_hz=10) as reader:
         with pytest.raises(ReaderError, match=r"bomb\.hdf5: the file declares 1612832000 bytes of rows, over the"):
             reader.messages(["/action", "/observations/images/top"])
+
+
+def test_directory_search_skips_hdf5_files_of_no_known_layout(tmp_path: Path) -> None:
+    act = tmp_path / "logs" / "episode_0.hdf5"
+    write_act(act, steps=3)
+    weights = tmp_path / "logs" / "policy_weights.h5"
+    with h5py.File(weights, "w") as f:
+        f.create_dataset("layer0/kernel", data=np.zeros((2, 2)))
+    assert find_logs([tmp_path / "logs"]) == [act]
+    assert find_logs([weights]) == [weights]  # named explicitly: kept (its reader then says why it cannot be read)
+
+
+def test_compress_len_in_another_camera_order_still_decodes(tmp_path: Path) -> None:
+    """ALOHA writes compress_len rows in its task config's camera order; a padded row decodes all the same."""
+    path = tmp_path / "episode_0.hdf5"
+    arrays = write_act(path, steps=4, compress=True)
+    with h5py.File(path, "a") as f:
+        table = f["compress_len"][()]
+        assert (table[0] != table[1]).any()  # the swap below changes what each camera is cut to
+        f["compress_len"][...] = table[::-1]
+    with open_log(path, rate_hz=50) as reader:
+        for cam in ("left_wrist", "top"):
+            images = [decode_image(r) for r in reader.messages([f"/observations/images/{cam}"])]
+            np.testing.assert_array_equal(np.stack(images), arrays[f"/observations/images/{cam}"])
