@@ -1,7 +1,8 @@
 """One log -> one synchronised episode: mapped streams, the frame grid, the task text.
 
 The reader is read twice: once for every numeric stream and the image stamps
-(nothing but stamps of images is kept), then once more for the image topics,
+(nothing but stamps of images is kept, and readers that can skip image bytes do),
+then once more for the image topics,
 where only the images picked for the grid are decoded (see :func:`iter_frames`).
 Memory is therefore bounded by the numeric data plus a few images per camera.
 
@@ -202,7 +203,7 @@ def read_episode(reader: LogReader, mapping: Mapping, window: tuple[int, int] | 
     image_stamp = {f.stream: mapping.stamp_of(f) for f in cameras}
     strings: list[StringRecord] = []
     counts: dict[str, int] = {}
-    for rec in reader.messages(mapping.topics):
+    for rec in reader.messages(mapping.topics, stamps_only=sorted(image_t)):  # images: stamps only here
         if mapping.task.source == "topic" and rec.topic == mapping.task.topic:
             if not isinstance(rec, StringRecord):
                 raise EpisodeError(f"task topic {rec.topic} is not a std_msgs/String topic")

@@ -63,9 +63,11 @@ class LogReader(ABC):
             for name, msgtype in sorted(self._catalog().items())
         ]
 
-    def messages(self, topics: Collection[str]) -> Iterator[Record]:
+    def messages(self, topics: Collection[str], stamps_only: Collection[str] = ()) -> Iterator[Record]:
         """Records of ``topics`` in receive-time order (ties keep log order).
 
+        ``stamps_only``: image topics whose records may come without their bytes (only the
+        stamps are wanted); readers that cannot skip them cheaply give them whole.
         Raises ReaderError at once if a topic is missing or of an unsupported type.
         """
         catalog = self._catalog()

@@ -280,8 +280,11 @@ class Hdf5Reader(LogReader):
     def _stream(self, topics: set[str]) -> Iterator[RawMessage]:  # pragma: no cover - messages() is overridden
         raise NotImplementedError("Hdf5Reader yields records directly")
 
-    def messages(self, topics: Collection[str]) -> Iterator[Record]:
-        """Rows of ``topics`` (dataset names) in step order; every check runs before the first row."""
+    def messages(self, topics: Collection[str], stamps_only: Collection[str] = ()) -> Iterator[Record]:
+        """Rows of ``topics`` (dataset names) in step order; every check runs before the first row.
+
+        Image datasets named in ``stamps_only`` are not read: their records have empty ``data``.
+        """
         wanted = sorted(set(topics))
         if missing := [t for t in wanted if t not in self._datasets]:
             raise ReaderError(
@@ -303,7 +306,8 @@ class Hdf5Reader(LogReader):
             raise ReaderError(f"{self.path}: datasets of {self.where} have different lengths (rows: {lengths})")
         self._check_sizes(sets)
         jpeg_len = self._jpeg_lengths(sets)
-        return self._rows(sets, jpeg_len)
+        skip = {t for t in stamps_only if t in self._datasets and self._datasets[t].kind in ("image", "jpeg")}
+        return self._rows(sets, jpeg_len, skip)
 
     def _check_sizes(self, sets: list[Hdf5Dataset]) -> None:
         try:
@@ -365,18 +369,28 @@ class Hdf5Reader(LogReader):
                 raise ReaderError(f"{self.path}: {d.name} gave {block.shape[0]} rows for rows {a}..{b - 1}")
             yield block
 
-    def _rows(self, sets: list[Hdf5Dataset], jpeg_len: dict[str, np.ndarray]) -> Iterator[Record]:
-        blocks = {d.name: self._blocks(d) for d in sets}
+    def _rows(self, sets: list[Hdf5Dataset], jpeg_len: dict[str, np.ndarray], skip: set[str]) -> Iterator[Record]:
+        blocks = {d.name: self._blocks(d) for d in sets if d.name not in skip}
         current: dict[str, tuple[int, np.ndarray]] = {}  # name -> (first row of the block, block)
         for k in range(sets[0].rows):
             t_ns = int(self._t_ns(k))
             for d in sets:
+                if d.name in skip:  # stamps only: the rows are not read
+                    yield self._stamp_record(d, t_ns)
+                    continue
                 start, block = current.get(d.name, (0, np.empty((0,))))
                 if k >= start + len(block):
                     start, block = k, next(blocks[d.name])
                     current[d.name] = (start, block)
                 row = block[k - start]
                 yield self._record(d, row, k, t_ns, jpeg_len)
+
+    def _stamp_record(self, d: Hdf5Dataset, t_ns: int) -> ImageRecord:
+        if d.kind == "jpeg":
+            return ImageRecord(d.name, t_ns, None, CV2_JPEG, 0, 0, 0, b"")
+        h, w = d.shape[1], d.shape[2]
+        channels = d.shape[3] if len(d.shape) == 4 else 1
+        return ImageRecord(d.name, t_ns, None, _IMAGE_CHANNELS[channels], w, h, w * channels, b"")
 
     def _record(self, d: Hdf5Dataset, row: np.ndarray, k: int, t_ns: int, jpeg_len: dict[str, np.ndarray]) -> Record:
         if d.kind == "array":

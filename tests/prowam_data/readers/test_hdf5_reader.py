@@ -193,3 +193,18 @@ def test_compress_len_in_another_camera_order_still_decodes(tmp_path: Path) -> N
         for cam in ("left_wrist", "top"):
             images = [decode_image(r) for r in reader.messages([f"/observations/images/{cam}"])]
             np.testing.assert_array_equal(np.stack(images), arrays[f"/observations/images/{cam}"])
+
+
+def test_stamps_only_images_are_not_read(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "episode_0.hdf5"
+    arrays = write_act(path, steps=5)
+    with open_log(path, rate_hz=50) as reader:
+        read: list[str] = []
+        blocks = reader._blocks  # noqa: SLF001 - counting the dataset reads
+        monkeypatch.setattr(reader, "_blocks", lambda d: (read.append(d.name), blocks(d))[1])
+        recs = list(reader.messages(["/action", "/observations/images/top"], stamps_only=["/observations/images/top"]))
+    assert read == ["/action"]
+    images = [r for r in recs if isinstance(r, ImageRecord)]
+    assert [r.t_ns for r in images] == [k * 20_000_000 for k in range(5)]
+    assert all(r.data == b"" and (r.width, r.height) == (32, 24) for r in images)
+    np.testing.assert_array_equal(np.stack([r.values for r in recs if isinstance(r, ArrayRecord)]), arrays["/action"])
