@@ -59,7 +59,8 @@ class ImageRecord(NamedTuple):
     topic: str
     t_ns: int
     header_t_ns: int | None
-    # "jpeg", "png" (compressed) or a raw encoding: "rgb8", "bgr8", "rgba8", "bgra8", "mono8"
+    # "jpeg", "png", "cv2jpeg" (compressed; see images.CV2_JPEG)
+    # or a raw encoding: "rgb8", "bgr8", "rgba8", "bgra8", "mono8"
     encoding: str
     width: int  # 0 for compressed images (known only after decoding)
     height: int
@@ -77,7 +78,7 @@ class StringRecord(NamedTuple):
 
 
 class ArrayRecord(NamedTuple):
-    """std_msgs/Float64MultiArray, Float32MultiArray, Float64, Float32."""
+    """std_msgs/Float64MultiArray, Float32MultiArray, Float64, Float32, Bool (1.0 / 0.0); HDF5 rows."""
 
     topic: str
     t_ns: int
