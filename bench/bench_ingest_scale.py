@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 from _common import JOINTS, cpu_model, frames_of, mapping_text, prowam, rosbags_floor
 
-from prowam_data.logwriter import LogMessage, f64_array, header, write_log
+from prowam_data.readers.logwriter import LogMessage, f64_array, header, write_log
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import pinocchio as pin
 
-from prowam_data.logwriter import LogMessage, f64_array, header, write_log
+from prowam_data.readers.logwriter import LogMessage, f64_array, header, write_log
 from prowam_env.world import (
     ARM_JOINTS,
     CAMERA_FRAME_ID,

@@ -10,7 +10,6 @@ from types import TracebackType
 from typing import Any, Self
 
 from prowam_data.readers.convert import SUPPORTED_TYPES, is_supported, normalize_type, to_record
-from prowam_data.readers.detect import detect_format
 from prowam_data.readers.errors import ReaderError, brief
 from prowam_data.readers.records import Record, TopicInfo
 
@@ -117,21 +116,3 @@ class LogReader(ABC):
         tb: TracebackType | None,
     ) -> None:
         self.close()
-
-
-def open_log(path: Path | str, demo: str | None = None, rate_hz: float | None = None) -> LogReader:
-    """Open a ROS1 bag, rosbag2 directory, MCAP file or HDF5 episode file, recognised by content.
-
-    HDF5 only: ``demo`` picks a robomimic demo group (default: the first), ``rate_hz`` the
-    recording rate of the rows (default: what the file records).
-    """
-    # Imported here: the reader modules import this one.
-    from prowam_data.readers.hdf5_reader import Hdf5Reader
-    from prowam_data.readers.mcap_reader import McapLogReader
-    from prowam_data.readers.rosbags_reader import RosbagsReader
-
-    path = Path(path)
-    fmt = detect_format(path)
-    if fmt == "hdf5":
-        return Hdf5Reader(path, demo=demo, rate_hz=rate_hz)
-    return McapLogReader(path) if fmt == "mcap" else RosbagsReader(path)

@@ -48,7 +48,7 @@ def write_seeds(dst: Path) -> dict[str, Path]:
     from hdf5_episodes import write_act, write_robomimic
     from synthetic_logs import TYPES, episode_messages
 
-    from prowam_data.logwriter import write_log
+    from prowam_data.readers.logwriter import write_log
 
     dst.mkdir(parents=True, exist_ok=True)
     seeds = {"act": dst / "act.hdf5", "act-jpeg": dst / "act_jpeg.hdf5", "robomimic": dst / "robomimic.hdf5"}

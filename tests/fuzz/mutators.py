@@ -659,7 +659,7 @@ def mcap_metadata(data: bytes, rng: random.Random) -> tuple[bytes, str]:
 
 
 # ---------------------------------------------------------------------------------------
-# Images with wrong sizes or encodings, written through prowam_data.logwriter
+# Images with wrong sizes or encodings, written through prowam_data.readers.logwriter
 
 IMAGE_FORMATS = ("ros1", "ros2-sqlite3", "ros2-mcap", "mcap")
 
@@ -696,7 +696,7 @@ def _png_claiming(h: int, w: int) -> bytes:
 
 
 def bad_image_messages(rng: random.Random) -> tuple[dict[str, str], list[Any], str]:
-    from prowam_data.logwriter import LogMessage, header
+    from prowam_data.readers.logwriter import LogMessage, header
 
     raw_t, comp_t = "/camera/image_raw", "/camera/image_raw/compressed"
     types = {raw_t: "sensor_msgs/msg/Image", comp_t: "sensor_msgs/msg/CompressedImage"}
@@ -791,7 +791,7 @@ def build_case(case: Case, seeds: dict[str, SeedLog], workdir: Path) -> tuple[Pa
     rng = random.Random(f"{case.seed_log}|{case.mutator}|{case.seed}|{case.index}")
     workdir.mkdir(parents=True)
     if case.mutator == "bad_images":
-        from prowam_data.logwriter import write_log
+        from prowam_data.readers.logwriter import write_log
 
         fmt = case.seed_log.removeprefix("synth/")
         types, msgs, detail = bad_image_messages(rng)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from prowam_data.logwriter import LogMessage, header
+from prowam_data.readers.logwriter import LogMessage, header
 
 T0 = 1_700_000_000 * 10**9
 RATE_HZ = 50

@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from prowam_data.logwriter import LogMessage, f64_array, header
+from prowam_data.readers.logwriter import LogMessage, f64_array, header
 
 JOINTS = ["j1", "j2", "j3"]
 TYPES = {

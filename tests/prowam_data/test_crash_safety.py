@@ -22,7 +22,7 @@ from lerobot_helpers import load
 from synthetic_logs import MAPPING, TYPES, episode_messages
 
 from prowam_data.export.ingest import work_dir_for
-from prowam_data.logwriter import write_log
+from prowam_data.readers.logwriter import write_log
 
 REPO = Path(__file__).resolve().parents[2]
 POINTS = int(os.environ.get("PROWAM_KILL_POINTS", "4"))

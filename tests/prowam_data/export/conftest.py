@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from synthetic_logs import MAPPING, TYPES, episode_messages
 
-from prowam_data.logwriter import write_log
+from prowam_data.readers.logwriter import write_log
 
 WriteEpisode = Callable[..., Path]
 

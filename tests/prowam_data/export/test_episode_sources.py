@@ -10,9 +10,9 @@ import pytest
 from bimanual_logs import TYPES, two_arm_messages
 
 from prowam_data.export.episode import EpisodeError, read_episode
-from prowam_data.logwriter import write_log
 from prowam_data.mapping import parse_mapping
 from prowam_data.readers import open_log
+from prowam_data.readers.logwriter import write_log
 
 BASE = """
 [dataset]

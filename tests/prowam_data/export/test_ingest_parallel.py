@@ -15,9 +15,9 @@ from prowam_data.export import distributed
 from prowam_data.export.distributed import ExecutorOptions, make_executors
 from prowam_data.export.ingest import IngestError, IngestOptions, work_dir_for
 from prowam_data.fsutil import exclusive_lock
-from prowam_data.logwriter import write_log
 from prowam_data.mapping import load_mapping
 from prowam_data.readers import find_logs
+from prowam_data.readers.logwriter import write_log
 
 
 @pytest.fixture(scope="module")

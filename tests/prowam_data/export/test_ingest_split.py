@@ -11,7 +11,7 @@ from synthetic_logs import MAPPING, T0, TYPES, episode_messages
 from prowam_cli.main import main
 from prowam_data.constants import PROWAM_META_FILE
 from prowam_data.export.ingest import work_dir_for
-from prowam_data.logwriter import LogMessage, write_log
+from prowam_data.readers.logwriter import LogMessage, write_log
 
 DEMOS_S = [(0.2, 1.6), (2.0, 3.5), (4.0, 5.8)]  # start / stop of each demonstration
 SECONDS = 6.0

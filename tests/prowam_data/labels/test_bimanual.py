@@ -14,7 +14,7 @@ import pytest
 from bimanual_logs import ARM_JOINTS, ARMS, SECONDS, TYPES, q_of, two_arm_messages
 
 from prowam_cli.main import main
-from prowam_data.logwriter import write_log
+from prowam_data.readers.logwriter import write_log
 
 FPS = 10
 

@@ -11,8 +11,8 @@ from bimanual_logs import TYPES, two_arm_messages
 from hdf5_episodes import write_act, write_robomimic
 
 from prowam_cli.main import main
-from prowam_data.logwriter import write_log
 from prowam_data.mapping import parse_mapping
+from prowam_data.readers.logwriter import write_log
 
 
 def scaffold(log: Path, capsys: pytest.CaptureFixture[str]) -> str:

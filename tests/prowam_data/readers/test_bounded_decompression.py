@@ -10,8 +10,8 @@ import pytest
 from synthetic_logs import TYPES, episode_messages
 
 from prowam_cli.main import main
-from prowam_data.logwriter import write_log
 from prowam_data.readers import ReaderError, bounded, open_log
+from prowam_data.readers.logwriter import write_log
 
 try:
     from compression import zstd  # Python >= 3.14

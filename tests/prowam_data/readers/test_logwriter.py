@@ -11,8 +11,8 @@ import pytest
 import yaml
 from synthetic_logs import TYPES, episode_messages
 
-from prowam_data.logwriter import COMPRESSIONS, write_log
 from prowam_data.readers import open_log
+from prowam_data.readers.logwriter import COMPRESSIONS, write_log
 
 CASES = [(fmt, c) for fmt, options in COMPRESSIONS.items() for c in options]
 
