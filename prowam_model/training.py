@@ -14,8 +14,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Mapping
-from contextlib import nullcontext
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import ExitStack, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from prowam_data.fsutil import exclusive_lock
 from prowam_model import distributed as dist
 from prowam_model.checkpoint import last_checkpoint, load_training_state, load_weights, refuse_non_empty
 
@@ -41,6 +42,15 @@ class TrainResult:
     score: float | None = None  # the restart score of the final weights (when asked for)
     restart_scores: dict[int, float] = field(default_factory=dict)  # seed -> score, restarts > 1
     kept_seed: int | None = None  # the candidate kept, restarts > 1
+
+
+@contextmanager
+def training_run(run: Path, device: str | torch.device) -> Iterator[torch.device]:
+    """Around one training call: join the torchrun process group (if launched), hold the run folder's
+    lock on rank 0 (one trainer per run directory), and yield this process's device."""
+    with dist.distributed_run(device), ExitStack() as stack:
+        dist.run_on_main(stack.enter_context, exclusive_lock(Path(run)))
+        yield dist.device_for(device)
 
 
 def cosine_schedule(warmup_steps: int, steps: int) -> Callable[[int], float]:

@@ -43,7 +43,6 @@ import json
 import logging
 import shutil
 from collections.abc import Callable
-from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,9 +50,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from prowam_data.fsutil import exclusive_lock
 from prowam_data.tomlconfig import dataclass_from, read_toml
 from prowam_model import distributed as dist
+from prowam_model import training
 from prowam_model.checkpoint import refuse_non_empty, save_checkpoint
 from prowam_model.episodes import EpisodeData, load_episodes, split_episodes, write_split
 from prowam_model.progress.data import Window, WindowStream
@@ -61,15 +60,6 @@ from prowam_model.progress.losses import TempKeys, loss_ord, loss_sem, loss_temp
 from prowam_model.progress.model import ProgressModel, TaskText, state_from_tensors, state_tensors, task_text
 from prowam_model.progress.ss_dtpe import SSDTPE, ProgressState, SSDTPEConfig
 from prowam_model.text import load_text_encoder
-from prowam_model.training import (
-    PRECISIONS,
-    TrainResult,
-    cosine_schedule,
-    dtype_of,
-    prepare_run,
-    resume_from,
-    train_loop,
-)
 
 logger = logging.getLogger(__name__)
 
@@ -132,8 +122,8 @@ class TrainConfig:
         for name in _AT_LEAST_ONE:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision = {self.precision!r} must be one of {PRECISIONS}")
+        if self.precision not in training.PRECISIONS:
+            raise ValueError(f"precision = {self.precision!r} must be one of {training.PRECISIONS}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction = {self.val_fraction} must be in (0, 1)")
         if len(set(self.val_episodes)) != len(self.val_episodes):
@@ -257,16 +247,14 @@ def train_progress(
     resume: bool = False,
     progress: bool = False,
     stop_after: int | None = None,
-) -> TrainResult:
+) -> training.TrainResult:
     """Train SS-DTPE on ``dataset`` into ``run``; ``stop_after`` ends early (tests of resume).
 
     Under torchrun every process calls this; it joins the process group (and leaves it
-    at the end) itself. Every rank returns the same TrainResult.
+    at the end) itself. Every rank returns the same training.TrainResult.
     """
     run = Path(run)
-    with dist.distributed_run(device), ExitStack() as stack:
-        dist.run_on_main(stack.enter_context, exclusive_lock(run))  # one trainer per run directory
-        dev = dist.device_for(device)
+    with training.training_run(run, device) as dev:
         if train_cfg.restarts == 1:
             return _train(dataset, run, model_cfg, train_cfg, dev, resume, progress, stop_after)
         return _train_restarts(dataset, run, model_cfg, train_cfg, dev, resume, progress, stop_after)
@@ -284,7 +272,7 @@ def _train_restarts(
     resume: bool,
     progress: bool,
     stop_after: int | None,
-) -> TrainResult:
+) -> training.TrainResult:
     """``train_cfg.restarts`` candidates in ``run/restarts/``, then the best one copied to ``run``.
 
     ``stop_after`` counts the steps of all candidates in order (a kill during the second
@@ -292,7 +280,7 @@ def _train_restarts(
     """
     if not resume:
         dist.run_on_main(refuse_non_empty, run)
-    results: list[TrainResult] = []
+    results: list[training.TrainResult] = []
     val_episodes = train_cfg.val_episodes
     for i in range(train_cfg.restarts):
         budget = None if stop_after is None else max(0, stop_after - i * train_cfg.steps)
@@ -376,7 +364,7 @@ def _train(
     progress: bool,
     stop_after: int | None,
     score_seed: int | None = None,
-) -> TrainResult:
+) -> training.TrainResult:
     """One run; with ``score_seed``, a finished run also gets its restart score (``restart_score``)."""
     from lerobot.utils.random_utils import set_seed  # lazy: LeRobot's utils import its package (start-up)
 
@@ -394,7 +382,7 @@ def _train(
     stream = training_stream(train_eps, train_cfg, rows)
     model_cfg = dataclasses.replace(model_cfg, mean_episode_length=stream.mean_length)
     action_dim = episodes[0].prev_action.shape[1]
-    raw = ProgressModel(model_cfg, action_dim, text.vocab_size).to(dev, dtype_of(train_cfg.precision))
+    raw = ProgressModel(model_cfg, action_dim, text.vocab_size).to(dev, training.dtype_of(train_cfg.precision))
     opt = torch.optim.AdamW(raw.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     config = {
         "stage": "progress",
@@ -408,12 +396,12 @@ def _train(
         "train_episodes": train_ids,
         "val_episodes": val_ids,
     }
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(train_cfg.warmup_steps, train_cfg.steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, training.cosine_schedule(train_cfg.warmup_steps, train_cfg.steps))
     state = raw.encoder.initial_state(len(rows), dev)
     start = 0
     ckpt = dist.run_on_main(_prepare_run, run, resume, config, train_cfg)  # every rank resumes from this one
     if ckpt is not None:
-        start, extra = resume_from(ckpt, raw, opt, sched)
+        start, extra = training.resume_from(ckpt, raw, opt, sched)
         state = _map_rows(state_from_tensors(state, extra), lambda v: v[rows.start : rows.stop].contiguous())
         logger.info("resumed %s at step %d", run, start)
     if train_cfg.compile:
@@ -443,7 +431,7 @@ def _train(
 
     end = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
     model.train()
-    losses, loop_s = train_loop(
+    losses, loop_s = training.train_loop(
         run=run, start=start, end=end, total=train_cfg.steps, step_fn=step_fn, save_fn=save_fn, sched=sched,
         log_every=train_cfg.log_every, checkpoint_every=train_cfg.checkpoint_every, desc="Training SS-DTPE",
         postfix={"loss": "total", "sem": "sem", "temp": "temp"}, progress=progress,
@@ -454,12 +442,12 @@ def _train(
         windows = train_cfg.restart_score_windows
         score = restart_score(raw, model_cfg, score_stream, text, windows, dev, train_cfg.precision)
     dist.barrier()  # rank 0's last checkpoint is written before any rank returns
-    return TrainResult(run, end, losses, train_ids, val_ids, loop_s, score)
+    return training.TrainResult(run, end, losses, train_ids, val_ids, loop_s, score)
 
 
 def _prepare_run(run: Path, resume: bool, config: dict[str, Any], train_cfg: TrainConfig) -> Path | None:
     """Rank 0: ``training.prepare_run`` plus the run's ``split.json``."""
-    ckpt = prepare_run(run, resume, config)
+    ckpt = training.prepare_run(run, resume, config)
     write_split(run / "split.json", config["train_episodes"], config["val_episodes"], train_cfg.seed)
     return ckpt
 

@@ -12,26 +12,16 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from prowam_data.fsutil import exclusive_lock
 from prowam_data.tomlconfig import dataclass_from, read_toml
 from prowam_model import distributed as dist
+from prowam_model import training
 from prowam_model.checkpoint import CheckpointError, save_checkpoint
 from prowam_model.progress.model import load_progress_run
-from prowam_model.training import (
-    PRECISIONS,
-    TrainResult,
-    cosine_schedule,
-    dtype_of,
-    prepare_run,
-    resume_from,
-    train_loop,
-)
 from prowam_model.wam.data import FrameSampler, attach_latents, collate, prepare, wam_frames
 from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.latents import load_autoencoder, save_autoencoder, train_autoencoder
@@ -65,8 +55,8 @@ class WAMTrainConfig:
     state_noise_std: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision = {self.precision!r} must be one of {PRECISIONS}")
+        if self.precision not in training.PRECISIONS:
+            raise ValueError(f"precision = {self.precision!r} must be one of {training.PRECISIONS}")
         for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
@@ -96,19 +86,15 @@ def train_wam(
     resume: bool = False,
     progress: bool = False,
     stop_after: int | None = None,
-) -> TrainResult:
+) -> training.TrainResult:
     """Train the WAM + HPIM on ``dataset`` into ``run`` with the frozen SS-DTPE of ``progress_run``.
 
     Under torchrun every process calls this (it joins and leaves the process group itself);
     every rank returns the same result.
     """
     run = Path(run)
-    with dist.distributed_run(device), ExitStack() as stack:
-        dist.run_on_main(stack.enter_context, exclusive_lock(run))  # one trainer per run directory
-        return _train(
-            dataset, run, Path(progress_run), model_cfg, train_cfg, dist.device_for(device), resume, progress,
-            stop_after,
-        )  # fmt: skip
+    with training.training_run(run, device) as dev:
+        return _train(dataset, run, Path(progress_run), model_cfg, train_cfg, dev, resume, progress, stop_after)
 
 
 def fit_latent_encoder(
@@ -140,7 +126,7 @@ def _train(
     resume: bool,
     progress: bool,
     stop_after: int | None,
-) -> TrainResult:
+) -> training.TrainResult:
     from lerobot.utils.random_utils import set_seed  # lazy: LeRobot's utils import its package (start-up)
 
     set_seed(train_cfg.seed)
@@ -156,7 +142,7 @@ def _train(
     mean_length = float(sum(e.length for e in train_eps) / len(train_eps))
     model_cfg = dataclasses.replace(model_cfg, mean_episode_length=mean_length)
     action_dim, state_dim = train_eps[0].action.shape[1], train_eps[0].state.shape[1]
-    dtype = dtype_of(train_cfg.precision)
+    dtype = training.dtype_of(train_cfg.precision)
     model = build_wam(model_cfg, progress_model, action_dim, state_dim)
     wam = model.wam
     trainable = [p for p in wam.parameters() if p.requires_grad]  # not the frozen latent encoder
@@ -178,16 +164,16 @@ def _train(
         "train_episodes": train_ids,
         "val_episodes": val_ids,
     }
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(train_cfg.warmup_steps, train_cfg.steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, training.cosine_schedule(train_cfg.warmup_steps, train_cfg.steps))
     start = 0
-    ckpt = dist.run_on_main(prepare_run, run, resume, config)  # every rank resumes from rank 0's choice
+    ckpt = dist.run_on_main(training.prepare_run, run, resume, config)  # every rank resumes from rank 0's choice
     frames = wam_frames(dataset, train_eps, data.image_key, model_cfg.image_size)
     fit_latent_encoder(run, wam, frames, train_ids, progress and main)
     attach_latents(train_eps, frames, wam.latents)  # frozen: every frame's latents once, on the CPU
     del frames
     model.to(dev, dtype)
     if ckpt is not None:
-        start, _ = resume_from(ckpt, model, opt, sched)
+        start, _ = training.resume_from(ckpt, model, opt, sched)
         model.freeze_progress()
         logger.info("resumed %s at step %d", run, start)
     if train_cfg.compile:
@@ -219,10 +205,10 @@ def _train(
 
     end = train_cfg.steps if stop_after is None else min(train_cfg.steps, stop_after)
     model.train()
-    losses, loop_s = train_loop(
+    losses, loop_s = training.train_loop(
         run=run, start=start, end=end, total=train_cfg.steps, step_fn=step_fn, save_fn=save_fn, sched=sched,
         log_every=train_cfg.log_every, checkpoint_every=train_cfg.checkpoint_every, desc="Training WAM",
         postfix={"loss": "total", "act": "act", "vid": "vid"}, progress=progress,
     )  # fmt: skip
     dist.barrier()  # rank 0's last checkpoint is written before any rank returns
-    return TrainResult(run, end, losses, train_ids, val_ids, loop_s=loop_s)
+    return training.TrainResult(run, end, losses, train_ids, val_ids, loop_s=loop_s)
