@@ -14,10 +14,19 @@ is the sample task; ``module:id`` imports a module that registers its own) for
 ``--episodes N`` episodes and reports the success rate and the cumulative stage completion
 S_k; ``--video FILE.mp4`` records the first episode.
 
+``--analysis NAME`` runs one of the paper's analyses on a stage-2 run (small backbone):
+``failure-stages`` (closed loop, needs --env: failed rollouts by the stage where they failed),
+``future-perturbation`` (future latents replaced by noise one horizon group at a time: action
+error by horizon and progress stage; with --env also the drop in S_k) or ``attention`` (action ->
+future attention with and without HPIM's modulation on a transit and a contact frame, PNGs);
+analysis.json and figures in RUN_DIR/analysis/NAME (or --out).
+
 Usage examples:
     prowam eval runs/sample/progress runs/sample/dataset
     prowam eval runs/sample/wam runs/sample/dataset --stage wam
     prowam eval runs/sample/wam --env prowam/PickPlace-v0 --episodes 10 --video runs/sample/rollout.mp4
+    prowam eval runs/sample/wam --analysis attention
+    prowam eval runs/sample/wam --analysis future-perturbation --env prowam/PickPlace-v0 --episodes 10
 """
 
 from __future__ import annotations
@@ -59,6 +68,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="closed loop: sample the next chunk in the background, this many ticks before the current one ends "
         "(0: synchronous)",
     )
+    p.add_argument(
+        "--analysis",
+        choices=("failure-stages", "future-perturbation", "attention"),
+        help="stage 2: one of the paper's analyses (see above)",
+    )
     p.set_defaults(run=run)
 
 
@@ -81,6 +95,10 @@ def run(args: argparse.Namespace) -> int:
     errors = (CheckpointError, DataError, DatasetError, TextError)
     try:
         stage = args.stage or _stage_of(args.run_dir) or "progress"
+        if args.analysis:
+            if stage != "wam":
+                return fail(f"--analysis needs a stage-2 (wam) run; {args.run_dir} is {stage}")
+            return _analysis(args)
         if args.env:
             if stage != "wam":
                 print(f"prowam eval --env needs a stage-2 (wam) run; {args.run_dir} is {stage}", file=sys.stderr)
@@ -182,4 +200,40 @@ def _closed_loop(args: argparse.Namespace) -> int:
     if m.get("video_path"):
         print(f"video of the first rollout: {m['video_path']}")
     print(f"wrote {Path(m['out']) / 'closed_loop.json'}")
+    return EXIT_OK
+
+
+def _analysis(args: argparse.Namespace) -> int:
+    from prowam_env import EnvError
+    from prowam_model.wam import analysis
+    from prowam_model.wam.closed_loop import EnvSetupError
+
+    try:
+        n = int(args.episodes) if args.episodes else 10
+    except ValueError:
+        return fail(f"--episodes {args.episodes!r}: with --analysis it is a number of rollouts")
+    try:
+        if args.analysis == "failure-stages":
+            if not args.env:
+                return fail("--analysis failure-stages is a closed-loop analysis: give --env ID")
+            m = analysis.failure_stage_analysis(args.run_dir, args.env, n, args.seed, args.out)
+            counts = ", ".join(f"{k} {v}" for k, v in m["failure_stages"].items())
+            print(f"{m['episodes']} rollouts, success rate {m['success_rate']:.2f}; failed at: {counts}")
+        elif args.analysis == "future-perturbation":
+            m = analysis.future_perturbation(args.run_dir, args.dataset, args.out, max(args.stride, 1), args.seed,
+                                             args.env, n)  # fmt: skip
+            for name, r in m["offline"].items():
+                stages = "  ".join(f"stage {k} {v:.4f}" for k, v in r["l1_by_stage"].items())
+                print(f"futures {name:<5} action L1 {r['l1']:.4f}  ({stages})")
+            for name, r in m.get("closed_loop", {}).items():
+                sk = "  ".join(f"{k} {v:.2f}" for k, v in r["stage_completion"].items())
+                print(f"futures {name:<5} closed loop: success {r['success_rate']:.2f}  {sk}")
+        else:
+            m = analysis.attention_analysis(args.run_dir, args.dataset, args.out, seed=args.seed)
+            for label, r in m["maps"].items():
+                print(f"{label}: future attention mass {r['future_mass_with']:.3f} with modulation, "
+                      f"{r['future_mass_without']:.3f} without (d_t {r['gate']:.2f}); {r['png']}")  # fmt: skip
+    except (analysis.AnalysisError, EnvSetupError, EnvError) as err:
+        return fail(str(err))
+    print(f"wrote {Path(m['out']) / 'analysis.json'}")
     return EXIT_OK

@@ -61,6 +61,7 @@ def trace_episode(
     seed: int,
     mean_length: float,
     batch: int = 32,
+    perturb_future: Any = None,
 ) -> EpisodeTrace:
     frames = np.arange(0, ep.length, stride)
     gates, tops, shares, errs = [], [], [], []
@@ -69,7 +70,8 @@ def trace_episode(
         b = collate([ep], rows, cfg, text, model.progress, mean_length)
         record: dict[str, list[torch.Tensor]] = {}
         gen = torch.Generator().manual_seed(seed + start)
-        actions, _, d = model.wam.sample(b, generator=gen, record=record)
+        extra = {"perturb_future": perturb_future} if perturb_future is not None else {}
+        actions, _, d = model.wam.sample(b, generator=gen, record=record, **extra)
         pred = action_denorm(actions.numpy())  # (B, H_a, A)
         truth = action_denorm(b.actions.numpy())
         err = np.abs(pred - truth)

@@ -18,6 +18,7 @@ action-query -> future-key logits. Variants (``WAMConfig.variant``):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -374,10 +375,12 @@ class JointWAM(nn.Module):
         return_weights: bool = False,
         record: dict[str, list[Tensor]] | None = None,
         cache: ContextCache | None = None,
+        modulate: bool = True,
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
         """One network evaluation: noisy future latents (B, F, C) and actions (B, H_a, A) -> velocities.
 
-        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then)."""
+        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then);
+        ``modulate=False`` drops HPIM's bias (the mask alone), for the attention analysis."""
         b, s, nf = context.shape[0], self.tokens_per_frame, self.cfg.future_frames
         fut = self.latent_in(noisy_future).reshape(b, nf, s, -1) + self.frame_pos[1:] + self.spatial_pos
         h_future = fut.reshape(b, nf * s, -1)  # (B, F, D)
@@ -385,7 +388,7 @@ class JointWAM(nn.Module):
         hpim, cfg = self.hpim, self.cfg.hpim
 
         def bias_fn(layer: int, h_future: Tensor) -> Tensor:
-            if hpim is None:
+            if hpim is None or not modulate:
                 return modulation_bias(allowed, None, layout.action_rows, layout.future_cols)
             omega = hpim.omega(layer, h_future, z)  # (B, F)
             if record is not None:
@@ -468,12 +471,14 @@ class JointWAM(nn.Module):
         generator: torch.Generator | None = None,
         record: dict[str, list[Tensor]] | None = None,
         kv_cache: bool = True,
+        perturb_future: Callable[[Tensor], Tensor] | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Euler sampling of both streams from noise: actions (B, H_a, A), future latents (B, F, C), d_t (B,).
 
         ``record``, if given, collects omega of every layer and step (``record["omega"]``). With ``kv_cache``
         the context's keys and values are computed once for all Euler steps (the same result, within float
-        rounding: the clean context attends to itself alone).
+        rounding: the clean context attends to itself alone). ``perturb_future`` (the "does imagination
+        help" analysis) rewrites the future latents (B, F, C) the actions attend to before every step.
         """
         b, dev = batch.image.shape[0], batch.image.device
         cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
@@ -488,6 +493,8 @@ class JointWAM(nn.Module):
         sigmas, deltas = self.flow.grid(dev)
         for sigma, delta in zip(sigmas, deltas, strict=True):
             s = sigma.expand(b)
+            if perturb_future is not None:
+                x_v = perturb_future(x_v)
             v_vid, v_act, _ = self.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, record=record,
                                               cache=cache)  # fmt: skip
             x_v = self.flow.step(x_v, v_vid, delta)

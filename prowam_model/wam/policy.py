@@ -70,6 +70,8 @@ class ProWAMPolicy:
             )
         self.async_lead = async_lead
         self.kv_cache = kv_cache  # small backbone: the context's keys and values computed once per chunk
+        # small backbone: rewrites the imagined future latents before every Euler step (wam.analysis)
+        self.perturb_future: Any = None
         if euler_steps is not None:
             set_euler_steps(self.model.wam, euler_steps)
         self.state_norm, self.action_norm = normalizers(config)
@@ -172,7 +174,9 @@ class ProWAMPolicy:
         """Sample a chunk: its actions skip .. skip + n_action_steps - 1 in dataset units, and d_t."""
         with torch.inference_mode():  # thread-local: the background sampler sets it itself
             wam = self.model.wam
-            extra = {"kv_cache": self.kv_cache} if isinstance(wam, JointWAM) else {}
+            extra: dict[str, Any] = {}
+            if isinstance(wam, JointWAM):  # the small backbone's options
+                extra = {"kv_cache": self.kv_cache, "perturb_future": self.perturb_future}
             actions, _, d = wam.sample(batch, generator=self._generator, **extra)
         chunk = self.action_norm.inverse(actions[0, skip : skip + self.n_action_steps].cpu().numpy())  # (n, A)
         return chunk, float(d[0])
