@@ -1,0 +1,16 @@
+"""``prowam export`` on a folder that is not a run. Exit code 1 and one line on stderr naming the input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from cli_helpers import one_line_error
+
+from prowam_cli.main import main
+
+
+def test_export_of_a_folder_that_is_not_a_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["export", str(tmp_path), "--out", str(tmp_path / "out")]) == 1
+    one_line_error(capsys, str(tmp_path))
+    assert not (tmp_path / "out").exists()
