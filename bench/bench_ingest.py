@@ -6,21 +6,33 @@ the same bag (the floor any ROS-bag converter pays).
 
     .venv/bin/python bench/bench_ingest.py                 # sample + large bag (about 2-4 min)
     .venv/bin/python bench/bench_ingest.py --seconds 60    # a smaller large bag
+    .venv/bin/python bench/bench_ingest.py --throughput    # floors vs prowam: 1 and 10 bags of 60 s (~8 min)
+
+``--throughput`` writes ``--bags`` bags of ``--bag-seconds`` (JPEG 320x240 at 15 Hz, 9-joint
+JointState at 100 Hz) and measures, in the same run: the floors of each bag (rosbags read +
+deserialize, cv2 JPEG decode, PyAV encode with LeRobot's codec settings), the start of a
+process that ingests (interpreter, prowam's and LeRobot's imports, split by package from
+``python -X importtime``), and ``prowam ingest`` of one bag and of all of them in one command,
+each against 1.5 x (its summed floors + one process start).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import cv2
+os.environ.setdefault("SVT_LOG", "1")  # the encoder floor below: SVT-AV1 prints its whole config otherwise
+
+import cv2  # noqa: E402
 import numpy as np
-from _common import JOINTS, frames_of, mapping_text, rosbags_floor
+from _common import JOINTS, frames_of, mapping_text, prowam, rosbags_floor
 
 from prowam_data.readers.logwriter import LogMessage, f64_array, header, write_log
 
@@ -94,14 +106,78 @@ def size_mb(paths: list[Path]) -> float:
     return total / 1e6
 
 
+def import_split() -> dict[str, float]:
+    """Seconds of import (self time, ``-X importtime``) of ``prowam ingest``'s modules by top-level package."""
+    code = "import prowam_cli.ingest, prowam_data.export.ingest, lerobot.datasets.lerobot_dataset"
+    res = subprocess.run([sys.executable, "-X", "importtime", "-c", code], capture_output=True, text=True, check=True)
+    by: dict[str, float] = {}
+    for line in res.stderr.splitlines():
+        if not line.startswith("import time:") or "|" not in line or "self [us]" in line:
+            continue
+        self_us, _, name = line.removeprefix("import time:").split("|")
+        top = name.strip().split(".")[0]
+        by[top] = by.get(top, 0.0) + int(self_us) / 1e6
+    return by
+
+
+def throughput(tmp: Path, bags: int, seconds: float) -> None:
+    from bench_ingest_scale import encode_alone, measure, speed_episode
+    from rosbags.highlevel import AnyReader
+
+    logs = tmp / "logs"
+    paths = [speed_episode(logs / f"ep{i:02d}.bag", "ros1", seconds, seed=i) for i in range(bags)]
+    mapping = tmp / "mapping.toml"
+    mapping.write_text(mapping_text("/camera/image/compressed"))
+    floors = []
+    for i, path in enumerate(paths):
+        read_s, _ = rosbags_floor(path)
+        jpegs = []
+        with AnyReader([path]) as reader:
+            conns = [c for c in reader.connections if c.topic == "/camera/image/compressed"]
+            for conn, _, raw in reader.messages(connections=conns):
+                jpegs.append(reader.deserialize(raw, conn.msgtype).data)
+        t = time.perf_counter()
+        frames = [cv2.cvtColor(cv2.imdecode(np.asarray(j), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for j in jpegs]
+        decode_s = time.perf_counter() - t
+        encode_s, _, _ = encode_alone(iter(frames), 15, tmp / f"alone{i}.mp4")
+        floors.append(read_s + decode_s + encode_s)
+        if i == 0:
+            print(f"floors of one {seconds:.0f} s bag: read + deserialize {read_s:.2f} s, decode {decode_s:.2f} s, "
+                  f"encode (LeRobot's settings) {encode_s:.2f} s = {floors[0]:.2f} s")  # fmt: skip
+    start = measure([sys.executable, "-c", "import prowam_cli.ingest, prowam_data.export.ingest, "
+                     "lerobot.datasets.lerobot_dataset"])  # fmt: skip
+    split = import_split()
+    ours = sum(v for k, v in split.items() if k.startswith("prowam"))
+    lerobot = split.get("lerobot", 0.0)
+    rest = sum(split.values()) - ours - lerobot
+    print(f"process start with ingest's imports: {start.wall_s:.2f} s; import self time: prowam {ours:.2f} s, "
+          f"LeRobot {lerobot:.2f} s, the rest (torch, datasets, av, ...) {rest:.2f} s")  # fmt: skip
+    for label, srcs, floor in (("1 bag", paths[:1], floors[0]), (f"{bags} bags", paths, sum(floors))):
+        out = tmp / f"out_{len(srcs)}"
+        r = measure(prowam("ingest", *srcs, "--mapping", mapping, "--out", out, "--no-progress"))
+        bound = 1.5 * (floor + start.wall_s)
+        print(f"ingest {label:<8} in one command: {r.wall_s:6.1f} s wall, {r.cpu_s:.0f} CPU-s, "
+              f"peak RSS {r.rss_max_mb} MB; "
+              f"floors {floor:.1f} s + start {start.wall_s:.1f} s -> bound 1.5x = {bound:.1f} s: "
+              f"{'within' if r.wall_s <= bound else 'OVER'} ({r.wall_s / (floor + start.wall_s):.2f}x)")  # fmt: skip
+        shutil.rmtree(out)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=int, default=200, help="length of the large bag (default 200: 100k JointStates)")
     ap.add_argument("--js-hz", type=int, default=500)
     ap.add_argument("--cam-hz", type=int, default=15)
     ap.add_argument("--skip-sample", action="store_true")
+    ap.add_argument("--throughput", action="store_true", help="only the floors-vs-prowam comparison (see above)")
+    ap.add_argument("--bags", type=int, default=10)
+    ap.add_argument("--bag-seconds", type=float, default=60.0)
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {platform.python_version()}, cpus={__import__('os').cpu_count()}")
+    if args.throughput:
+        with tempfile.TemporaryDirectory(prefix="prowam-bench-") as tmp_s:
+            throughput(Path(tmp_s), args.bags, args.bag_seconds)
+        return 0
     with tempfile.TemporaryDirectory(prefix="prowam-bench-") as tmp_s:
         tmp = Path(tmp_s)
         if not args.skip_sample:

@@ -9,6 +9,9 @@ same run and episodes:
 - ``sync-K``: the same with K Euler steps (``--euler-steps``, default 5 and 3);
 - ``async``: KV cache, the next chunk sampled in a background thread ``--async-lead`` ticks early.
 
+Ticks start every control period, as on a robot (the rest of each period is slept), so the
+background sampler gets the time a real control loop gives it.
+
 The limit: the control period of the dataset (1/15 s = 66.7 ms at 15 fps); half of it (33 ms) is
 the target for a synchronous replanning tick. A figure printer, not a test; run it on an idle
 machine.
@@ -40,15 +43,22 @@ REPO = Path(__file__).resolve().parents[1]
 PERIOD_MS = 1000 / 15
 
 
-def measure(policy: ProWAMPolicy, ticks: int, device: str) -> tuple[list[float], list[float]]:
-    """(ms of ticks that took a new chunk, ms of the other ticks) over ``ticks`` ticks of the env."""
+def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> tuple[list[float], list[float]]:
+    """(ms of ticks that took a new chunk, ms of the other ticks) over ``ticks`` ticks of the env.
+
+    ``real_time``: ticks start every control period, as on a robot (the rest of a period is slept), so
+    that a chunk sampled in the background has the time the robot gives it."""
     env = gym.make("prowam/PickPlace-v0").unwrapped
     obs, _ = env.reset(seed=0)
     policy.reset()
     policy.act(obs, env.task)  # warm-up (allocations, first text encoding)
     policy.reset()
     chunk_ms, tick_ms = [], []
+    next_tick = time.perf_counter()
     for i in range(ticks):
+        if real_time:
+            time.sleep(max(0.0, next_tick - time.perf_counter()))
+            next_tick += PERIOD_MS / 1000
         replans = i % policy.n_action_steps == 0
         if device.startswith("cuda"):
             torch.cuda.synchronize()
@@ -73,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--euler-steps", type=int, nargs="*", default=[5, 3], help="fewer Euler steps to time")
-    p.add_argument("--async-lead", type=int, default=1, help="ticks ahead the asynchronous mode starts a chunk")
+    p.add_argument("--async-lead", type=int, default=2, help="ticks ahead the asynchronous mode starts a chunk")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -84,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     settings += [(f"async (lead {args.async_lead})", {"async_lead": args.async_lead})]
     for name, kwargs in settings:
         policy = ProWAMPolicy.from_run(args.run, device=args.device, **kwargs)
-        chunk_ms, tick_ms = measure(policy, args.ticks, args.device)
+        chunk_ms, tick_ms = measure(policy, args.ticks, args.device, real_time=True)
         policy.close()
         steps = kwargs.get("euler_steps", policy.cfg.flow.infer_steps)
         worst = max(chunk_ms + tick_ms)
