@@ -9,8 +9,8 @@
   horizon step, overall and by progress stage (0: before the first gripper anchor, 1: between the
   first and the second, 2: after), and in closed loop (with ``--env``) as the drop in S_k.
 - ``attention``: the attention of the action queries over the future keys, with and without
-  HPIM's modulation, averaged over layers and heads, on a transit frame (gate label 0) and a
-  contact frame (gate label 1) of a held-out episode, as PNGs.
+  HPIM's modulation, averaged over layers and heads, on a transit frame (gate label y = 1) and a
+  contact frame (y = 0, inside an interaction; y = 1 - c) of a held-out episode, as PNGs.
 
 Small backbone only (the hooks are ``JointWAM.sample(perturb_future=...)`` and
 ``JointWAM.velocities(modulate=...)``).
@@ -228,7 +228,7 @@ def attention_analysis(
     valid = ep.gate_valid.numpy()
     y = ep.gate_target.numpy()
     picks = {}
-    for label, value in (("transit", 0.0), ("contact", 1.0)):
+    for label, value in (("transit", 1.0), ("contact", 0.0)):  # y = 1 - c: c_t = 1 in an interaction
         hits = np.flatnonzero(valid & (y == value))
         if len(hits):
             picks[label] = int(hits[len(hits) // 2])
