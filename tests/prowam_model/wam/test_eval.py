@@ -9,6 +9,8 @@ import pytest
 from wam_helpers import TINY_W
 
 from prowam_cli.main import main
+from prowam_data.constants import GATE_TARGET
+from prowam_data.dataset import Dataset
 
 
 def test_offline_eval_writes_metrics_naming_checkpoint_dataset_and_episodes(
@@ -37,6 +39,10 @@ def test_analyses_run_from_the_cli_and_write_their_figures(
     assert main(["eval", str(stage2), "--analysis", "attention", "--out", str(out)]) == 0
     a = json.loads((out / "analysis.json").read_text())
     assert set(a["maps"]) <= {"transit", "contact"} and a["maps"]
+    root = json.loads((stage2 / "config.json").read_text())["dataset"]
+    y = next(r for r in Dataset(root).episodes([GATE_TARGET]) if r.episode_index == a["episode"]).columns[GATE_TARGET]
+    for label, t in a["frames"].items():  # y = 1 - c: transit frames have y = 1, contact frames y = 0
+        assert y.reshape(-1)[t] == (1.0 if label == "transit" else 0.0)
     for r in a["maps"].values():
         assert Path(r["png"]).stat().st_size > 0
         assert 0.0 < r["future_mass_with"] <= 1.0 and 0.0 < r["future_mass_without"] <= 1.0
