@@ -11,14 +11,14 @@ import resource
 import shutil
 import signal
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from mutators import Case, SeedLog, boundaries, build_case, mutators_for
 
-from prowam_data.readers import ImageDecodeError, ImageRecord, ReaderError, decode_image, open_log
+from prowam_data.readers import ImageDecodeError, ImageRecord, LogReader, ReaderError, decode_image, open_log
 
 CASE_TIMEOUT_S = 10
 MEMORY_HEADROOM = 1 << 30  # address space a case may add to the process (RLIMIT_AS)
@@ -81,13 +81,20 @@ def exercise(path: Path) -> int:
         supported = [t.name for t in topics if t.supported]
         if not supported:
             return 0
-        for rec in reader.messages(supported):
-            n += 1
-            if isinstance(rec, ImageRecord):
-                try:
-                    decode_image(rec, str(path))
-                except ImageDecodeError as err:
-                    check_message(err, path)
+        n += read_records(reader, supported, path, check_message)
+    return n
+
+
+def read_records(reader: LogReader, topics: list[str], path: Path, check: Callable[[ReaderError, Path], None]) -> int:
+    """Every record of ``topics``, decoding each image; ``check`` vets the message of an image that fails."""
+    n = 0
+    for rec in reader.messages(topics):
+        n += 1
+        if isinstance(rec, ImageRecord):
+            try:
+                decode_image(rec, str(path))
+            except ImageDecodeError as err:
+                check(err, path)
     return n
 
 

@@ -28,9 +28,10 @@ from typing import Any, NamedTuple
 
 import h5py
 import numpy as np
+from harness import read_records
 from mutators import bit_burst, bit_flip, truncate_random
 
-from prowam_data.readers import Hdf5Reader, ImageDecodeError, ImageRecord, ReaderError, decode_image, open_log
+from prowam_data.readers import Hdf5Reader, ReaderError, open_log
 
 BOMB_LIMIT = 4 << 20  # the decompression limit under which the bomb cases run
 HDF5_MUTATORS = ("truncate_random", "bit_flip", "bit_burst", "h5_reshape", "h5_delete", "h5_attrs")
@@ -244,11 +245,5 @@ def exercise_any(path: Path, check: Callable[[ReaderError, Path], None]) -> int:
         with open_log(path, demo=demo, rate_hz=50) as reader:
             reader.metadata()
             supported = [t.name for t in reader.topics() if t.supported]
-            for rec in reader.messages(supported):
-                n += 1
-                if isinstance(rec, ImageRecord):
-                    try:
-                        decode_image(rec, str(path))
-                    except ImageDecodeError as err:
-                        check(err, path)
+            n += read_records(reader, supported, path, check)
     return n
