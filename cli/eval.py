@@ -167,6 +167,11 @@ def _offline_wam(args: argparse.Namespace) -> int:
                 r = rel[name]
                 share = ", ".join(f"{s:.3f}" for s in r["future_frame_share"])
                 print(f"relevance {name:<15} top-20% mass {r['top20_mass']:.3f}  future-frame share [{share}]")
+    anchors = m.get("anchors", {})
+    for name, r in sorted(anchors.items()):
+        if name.startswith("anchor_") and r.get("frames"):
+            print(f"{name.replace('_', ' '):<13} median {r['median_px']:.2f} px  90% {r['p90_px']:.2f} px  "
+                  f"within 1 px {r['within_1px']:.2f}  ({r['frames']} frames, camera pixels)")  # fmt: skip
     p = m["progress"]
     print(f"progress      mean Spearman {p['mean_spearman']:.3f}  Kendall {p['mean_kendall']:.3f}")
     print(f"wrote {Path(m['out']) / 'metrics.json'} and plots")

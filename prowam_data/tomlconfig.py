@@ -48,6 +48,8 @@ def _describe(kind: Any) -> str:
         return kind.__name__
     origin = typing.get_origin(kind)
     args = typing.get_args(kind)
+    if origin is list:
+        return f"a list of {_describe(args[0])}"
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
             return f"a list of {_describe(args[0])}"
@@ -94,11 +96,26 @@ def _convert(kind: Any, value: Any) -> Any:
         if len(value) != len(args):
             raise TypeError
         return tuple(_convert(a, v) for a, v in zip(args, value, strict=True))
+    if origin is list:
+        if not isinstance(value, list):
+            raise TypeError
+        return [_convert(args[0], v) for v in value]
     if origin is dict:
         if not isinstance(value, dict):
             raise TypeError
         return dict(value)
     raise TypeError
+
+
+def _nested_config(kind: Any) -> type | None:
+    """The config dataclass of a field typed ``Config`` or ``Config | None``; None for any other type."""
+    if dataclasses.is_dataclass(kind) and isinstance(kind, type):
+        return kind
+    if typing.get_origin(kind) in (types.UnionType, typing.Union):
+        inner = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(inner) == 1 and dataclasses.is_dataclass(inner[0]) and isinstance(inner[0], type):
+            return inner[0]
+    return None
 
 
 def dataclass_from(
@@ -114,8 +131,9 @@ def dataclass_from(
         if name not in table:
             continue
         kind, value = hints[name], table[name]
-        if dataclasses.is_dataclass(kind) and isinstance(value, dict):
-            kwargs[name] = dataclass_from(kind, value, f"{where}.{name}", path, error)
+        nested = _nested_config(kind)
+        if nested is not None and isinstance(value, dict):
+            kwargs[name] = dataclass_from(nested, value, f"{where}.{name}", path, error)
             continue
         try:
             kwargs[name] = _convert(kind, value)

@@ -10,6 +10,7 @@ losses. State and action are normalised with the dataset's ``meta/stats.json``.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,12 +19,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from prowam_data.constants import ACTION, GATE_TARGET, GATE_VALID, OBS_STATE
+from prowam_data.constants import ACTION, ANCHOR_GRIPPER, EE_POS, GATE_TARGET, GATE_VALID, OBS_STATE
 from prowam_data.dataset import Dataset
+from prowam_data.kinematics.robots import KinematicsError
 from prowam_model.episodes import DataError, EpisodeData, load_episodes
 from prowam_model.progress.model import ProgressModel, TaskText, task_text
 from prowam_model.text import text_encoder_for
+from prowam_model.wam.anchors import anchor_targets
+from prowam_model.wam.ee_actions import EEActionSpace
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -63,6 +69,9 @@ class WAMEpisode:
     z: torch.Tensor  # (T, P, D_p) Z_t of the frozen SS-DTPE
     z_prev: torch.Tensor  # (T, P, D_p) Z_{t-1}; row 0 is Z_{-1}
     latents: torch.Tensor | None = None  # (T, S, C) the WAM's frozen latents of every frame (attach_latents)
+    anchor_uv: torch.Tensor | None = None  # (T, K, 2) wam.anchors targets (attach_anchors)
+    anchor_valid: torch.Tensor | None = None  # bool (T, K)
+    anchor_pos: np.ndarray | None = None  # (K, 3) world positions of the episode's anchors (NaN: none)
 
     @property
     def length(self) -> int:
@@ -73,8 +82,10 @@ class WAMEpisode:
 class WAMDataset:
     episodes: list[WAMEpisode]
     state_norm: Normalizer
-    action_norm: Normalizer
+    action_norm: Normalizer  # of the WAM's actions (end-effector targets with action_space = "ee")
     image_key: str
+    ee: EEActionSpace | None = None  # action_space = "ee": the joint <-> end-effector mapping
+    joint_action_norm: Normalizer | None = None  # action_space = "ee": the dataset's action stats (a_{t-1})
 
 
 def _column(table: object, key: str) -> np.ndarray:
@@ -104,11 +115,33 @@ def progress_tokens(progress: ProgressModel, ep: EpisodeData, text: TaskText) ->
     return z, z_prev
 
 
+def ee_action_space(dataset: Dataset) -> EEActionSpace:
+    """The joint <-> end-effector mapping of ``dataset``: the robot of its ``label-gates`` run, its action and
+    state names."""
+    arms = (dataset.meta.prowam.get("label_gates") or {}).get("arms") or []
+    if not arms:
+        raise DataError(f"{dataset.root}: action_space = 'ee' needs the robot of `prowam label-gates` (none recorded)")
+    arm = arms[0]
+    try:
+        return EEActionSpace.from_dict(
+            {"robot": arm["robot"], "urdf": arm.get("urdf", ""), "ee_frame": arm["ee_frame"],
+             "action_names": dataset.meta.names(ACTION), "state_names": dataset.meta.names(OBS_STATE)}
+        )  # fmt: skip
+    except (KinematicsError, KeyError, TypeError) as err:
+        raise DataError(f"{dataset.root}: action_space = 'ee': {err}") from err
+
+
 def load_wam_dataset(
-    root: Path | Dataset, episodes: list[EpisodeData], image_key: str | None, progress: ProgressModel, text: TaskText
+    root: Path | Dataset,
+    episodes: list[EpisodeData],
+    image_key: str | None,
+    progress: ProgressModel,
+    text: TaskText,
+    action_space: str = "joint",
 ) -> WAMDataset:
     """``episodes`` (from ``episodes.load_episodes(root, ...)``) with the columns stage 2 needs and their cached
-    Z_t; ``root`` is a dataset folder or a ``Dataset`` already open."""
+    Z_t; ``root`` is a dataset folder or a ``Dataset`` already open. ``action_space = "ee"``: actions as
+    end-effector targets and the state with the end effector's position appended (``wam.ee_actions``)."""
     dataset = root if isinstance(root, Dataset) else Dataset(root)
     root = dataset.root
     ds = dataset.lerobot()
@@ -123,8 +156,17 @@ def load_wam_dataset(
     ep_col = np.asarray(table["episode_index"])
     state_norm = Normalizer.from_stats(ds.meta.stats[OBS_STATE])
     action_norm = Normalizer.from_stats(ds.meta.stats[ACTION])
-    state = state_norm(_column(table, OBS_STATE))
-    action = action_norm(_column(table, ACTION))
+    ee, joint_norm = None, None
+    if action_space == "ee":
+        ee, joint_norm = ee_action_space(dataset), action_norm
+        raw_state = np.concatenate([_column(table, OBS_STATE), ee.ee_position(_column(table, OBS_STATE))], axis=1)
+        raw_action = ee.to_ee(_column(table, ACTION))
+        state_norm = Normalizer(raw_state.mean(0), np.maximum(raw_state.std(0), 1e-6))
+        action_norm = Normalizer(raw_action.mean(0), np.maximum(raw_action.std(0), 1e-6))
+        state, action = state_norm(raw_state), action_norm(raw_action)
+    else:
+        state = state_norm(_column(table, OBS_STATE))
+        action = action_norm(_column(table, ACTION))
     gate_t = _column(table, GATE_TARGET)[:, 0]
     gate_v = _column(table, GATE_VALID)[:, 0] > 0.5
     for name, values in ((OBS_STATE, state), (ACTION, action), (GATE_TARGET, gate_t)):
@@ -145,7 +187,7 @@ def load_wam_dataset(
                 z_prev=z_prev,
             )
         )
-    return WAMDataset(out, state_norm, action_norm, key)
+    return WAMDataset(out, state_norm, action_norm, key, ee, joint_norm)
 
 
 def collate(
@@ -166,7 +208,7 @@ def collate(
     actions = torch.zeros(b, h, first.action.shape[1])
     action_valid = torch.zeros(b, h, dtype=torch.bool)
     state = torch.zeros(b, first.state.shape[1])
-    prev = torch.zeros(b, first.action.shape[1])
+    prev = torch.zeros(b, first.base.prev_action.shape[1])  # a_{t-1} in the dataset's own (joint) units
     z = torch.zeros(b, *first.z.shape[1:])
     z_prev = torch.zeros_like(z)
     t_norm = torch.zeros(b)
@@ -174,6 +216,9 @@ def collate(
     gate_v = torch.zeros(b, dtype=torch.bool)
     cached = all(episodes[e].latents is not None for e, _ in rows)
     latents = torch.zeros(b, 1 + nf, *first.latents.shape[1:]) if cached and first.latents is not None else None
+    anchored = cfg.anchors > 0 and all(episodes[e].anchor_uv is not None for e, _ in rows)
+    anchor_uv = torch.zeros(b, cfg.anchors, 2) if anchored else None
+    anchor_valid = torch.zeros(b, cfg.anchors, dtype=torch.bool) if anchored else None
     tasks = []
     for i, (e, t) in enumerate(rows):
         ep = episodes[e]
@@ -193,6 +238,8 @@ def collate(
         z[i], z_prev[i] = ep.z[t], ep.z_prev[t]
         t_norm[i] = t / mean_length
         gate_t[i], gate_v[i] = ep.gate_target[t], ep.gate_valid[t]
+        if anchor_uv is not None and anchor_valid is not None:
+            anchor_uv[i], anchor_valid[i] = ep.anchor_uv[t], ep.anchor_valid[t]  # type: ignore[index]
         tasks.append(ep.base.task)
     tokens, tmask = text.batch(tasks)
     with torch.no_grad():
@@ -213,7 +260,31 @@ def collate(
         gate_target=gate_t,
         gate_valid=gate_v,
         latents=latents,
+        anchor_uv=anchor_uv,
+        anchor_valid=anchor_valid,
     )
+
+
+def attach_anchors(dataset: Path, episodes: list[WAMEpisode], cfg: WAMConfig) -> None:
+    """wam.anchors > 0: the targets of the anchor head (``anchors.anchor_targets``) of every frame of ``episodes``,
+    from the dataset's prowam.ee_pos and prowam.anchor_gripper (``label-gates``) and ``cfg.camera``."""
+    if cfg.anchors == 0:
+        return
+    if cfg.camera is None:
+        raise DataError(f"wam.anchors = {cfg.anchors} needs [model.camera], the calibration of the camera the WAM sees")
+    ds = Dataset(dataset).lerobot()
+    missing = [k for k in (EE_POS, ANCHOR_GRIPPER) if k not in ds.meta.features]
+    if missing:
+        raise DataError(f"{dataset}: no {', '.join(missing)} feature (run `prowam label-gates` first)")
+    table = ds.hf_dataset.with_format(None)
+    ep_col = np.asarray(table["episode_index"])
+    ee, flag = _column(table, EE_POS), _column(table, ANCHOR_GRIPPER)[:, 0]
+    for ep in episodes:
+        rows = np.flatnonzero(ep_col == ep.base.episode_index)
+        uv, valid, where = anchor_targets(ee[rows], flag[rows], cfg.camera, cfg.anchors)
+        if not valid.any():
+            logger.warning("%s: episode %d has no gripper anchor in view", dataset, ep.base.episode_index)
+        ep.anchor_uv, ep.anchor_valid, ep.anchor_pos = torch.from_numpy(uv), torch.from_numpy(valid), where
 
 
 @torch.no_grad()
@@ -245,14 +316,16 @@ class FrameSampler:
         return [self.index[i] for i in picks.tolist()]
 
 
-def prepare(dataset: Path, p_config: dict[str, Any], progress_model: ProgressModel) -> tuple[WAMDataset, TaskText]:
+def prepare(
+    dataset: Path, p_config: dict[str, Any], progress_model: ProgressModel, action_space: str = "joint"
+) -> tuple[WAMDataset, TaskText]:
     """The dataset with its cached Z_t and the task text, for the SS-DTPE of ``p_config`` (training and eval)."""
     image_size = progress_model.encoder.cfg.image_size
     image_key = p_config.get("image_key") or None
     dataset = Dataset(dataset)  # opened once for both readers below
     episodes = load_episodes(dataset, image_key, image_size)
     text = task_text(text_encoder_for(p_config), episodes, dataset)
-    return load_wam_dataset(dataset, episodes, image_key, progress_model, text), text
+    return load_wam_dataset(dataset, episodes, image_key, progress_model, text, action_space), text
 
 
 def wam_frames(
@@ -277,3 +350,8 @@ def cache_latents(dataset: Path, data: WAMDataset, episodes: list[WAMEpisode], w
 def normalizers(config: dict[str, Any]) -> tuple[Normalizer, Normalizer]:
     """(state, action) normalisers recorded in a stage-2 config."""
     return Normalizer.from_dict(config["state_norm"]), Normalizer.from_dict(config["action_norm"])
+
+
+def joint_action_normalizer(config: dict[str, Any]) -> Normalizer:
+    """The normaliser of the dataset's own (joint-target) actions, which SS-DTPE reads as a_{t-1}."""
+    return Normalizer.from_dict(config.get("joint_action_norm") or config["action_norm"])

@@ -22,8 +22,8 @@ import torch
 
 from prowam_model.episodes import DataError
 from prowam_model.progress.eval import progress_metrics, rollout
-from prowam_model.wam.data import WAMEpisode, cache_latents, collate, normalizers, prepare
-from prowam_model.wam.joint_wam import WAMConfig
+from prowam_model.wam.data import WAMEpisode, attach_anchors, cache_latents, collate, normalizers, prepare
+from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.model import ProWAM, set_euler_steps
 from prowam_model.wam.runs import load_wam_run
 
@@ -39,6 +39,7 @@ class EpisodeTrace:
     top20: np.ndarray  # (N,) top-20% mass of omega / F
     frame_share: np.ndarray  # (N, N_f) share of omega / F per future latent frame
     abs_err: np.ndarray  # (N, H_a, A) |a_hat - a| in dataset units, NaN past the end
+    anchor_err: np.ndarray | None = None  # (N, K) wam.anchors: distance to the anchor's pixel, normalised units
 
 
 def relevance_stats(omega: torch.Tensor, future_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -64,7 +65,7 @@ def trace_episode(
     perturb_future: Any = None,
 ) -> EpisodeTrace:
     frames = np.arange(0, ep.length, stride)
-    gates, tops, shares, errs = [], [], [], []
+    gates, tops, shares, errs, anchor_errs = [], [], [], [], []
     for start in range(0, len(frames), batch):
         rows = [(0, int(t)) for t in frames[start : start + batch]]
         b = collate([ep], rows, cfg, text, model.progress, mean_length)
@@ -78,6 +79,10 @@ def trace_episode(
         err[~b.action_valid.numpy()] = np.nan
         errs.append(err)
         gates.append(d.numpy())
+        found = model.wam.anchors(b) if b.anchor_uv is not None and b.anchor_valid is not None else None
+        if found is not None:
+            dist = (found[1] - b.anchor_uv).norm(dim=-1).numpy()  # (B, K)
+            anchor_errs.append(np.where(b.anchor_valid.numpy(), dist, np.nan))
         if record.get("omega"):
             omega = torch.stack(record["omega"]).mean(0)  # (B, F) mean over layers and steps
             top, share = relevance_stats(omega, cfg.future_frames)
@@ -94,6 +99,7 @@ def trace_episode(
         top20=np.concatenate(tops) if tops else np.full(len(frames), np.nan),
         frame_share=np.concatenate(shares) if shares else np.full((len(frames), nf), np.nan),
         abs_err=np.concatenate(errs),
+        anchor_err=np.concatenate(anchor_errs) if anchor_errs else None,
     )
 
 
@@ -127,6 +133,29 @@ def action_metrics(errs: np.ndarray) -> dict[str, Any]:
         "mse_by_step": [float(x) for x in mse_step],
         "l1_by_dim": [float(x) for x in np.nanmean(errs, axis=(0, 1))],
     }
+
+
+def anchor_metrics(traces: list[EpisodeTrace], cfg: WAMConfig) -> dict[str, Any]:
+    """wam.anchors: per anchor, the median and 90th percentile distance (camera pixels) between the head's
+    position and the anchor's projected pixel, over the frames it counts for, and the share within 1 pixel."""
+    if cfg.camera is None or any(t.anchor_err is None for t in traces):
+        return {"available": False}
+    err = np.concatenate([t.anchor_err for t in traces])  # type: ignore[misc]  # (N, K)
+    px = err * max(cfg.camera.width, cfg.camera.height) / 2.0  # normalised units -> camera pixels
+    out: dict[str, Any] = {"available": True, "camera_pixels": [cfg.camera.width, cfg.camera.height]}
+    for k in range(px.shape[1]):
+        e = px[:, k][~np.isnan(px[:, k])]
+        out[f"anchor_{k + 1}"] = (
+            {
+                "frames": int(len(e)),
+                "median_px": float(np.median(e)),
+                "p90_px": float(np.percentile(e, 90)),
+                "within_1px": float(np.mean(e <= 1.0)),
+            }  # fmt: skip
+            if len(e)
+            else {"frames": 0}
+        )
+    return out
 
 
 def relevance_by_label(traces: list[EpisodeTrace]) -> dict[str, Any]:
@@ -206,12 +235,14 @@ def evaluate_wam(
         set_euler_steps(model.wam, euler_steps)
     dataset = Path(dataset or config["dataset"])
     cfg = WAMConfig.from_dict(config["model"])
-    data, text = prepare(dataset, config["progress_config"], model.progress)
+    data, text = prepare(dataset, config["progress_config"], model.progress, cfg.action_space)
     wanted = episodes if episodes is not None else [int(i) for i in config["val_episodes"]]
     held = [e for e in data.episodes if e.base.episode_index in wanted]
     if not held:
         raise DataError(f"{dataset}: none of the episodes {wanted} is in the dataset")
     cache_latents(dataset, data, held, model.wam)
+    if cfg.anchors and isinstance(model.wam, JointWAM):
+        attach_anchors(dataset, held, cfg)
     _, action_norm = normalizers(config)
     traces = [
         trace_episode(model, cfg, ep, text, action_norm.inverse, stride, seed, cfg.mean_episode_length) for ep in held
@@ -231,6 +262,7 @@ def evaluate_wam(
         "action": action_metrics(errs),
         "gate": gate_metrics(gate, y, valid) if model.wam.hpim is not None else {"available": False},
         "relevance": relevance_by_label(traces),
+        "anchors": anchor_metrics(traces, cfg),
         "progress": {
             "mean_spearman": float(np.mean([p["spearman"] for p in prog])),
             "mean_kendall": float(np.mean([p["kendall"] for p in prog])),

@@ -27,6 +27,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from prowam_data.tomlconfig import from_table, to_table
+from prowam_model.wam.anchors import AnchorHead, CameraConfig, anchor_features, anchor_loss, backproject
+from prowam_model.wam.ee_actions import ACTION_SPACES
 from prowam_model.wam.flow import FlowConfig, MaskedMean, RectifiedFlow, local_masked_mean, squared_error
 from prowam_model.wam.hpim import HPIM, HPIMConfig, modulation_bias
 from prowam_model.wam.keypoints import SpatialSoftmaxKeypoints
@@ -65,12 +67,22 @@ class WAMConfig:
     spatial_pos: str = "sincos"  # position of a latent token in its frame: fixed 2D "sincos" (DiT's) | "learned"
     keypoints: int = 0  # K spatial-softmax keypoints of O_t's latent cells as extra context tokens (not in the paper)
     keypoint_width: int = 32  # channels of the keypoint convolution (and features per keypoint)
+    # K interaction anchors located in O_t's pixels as extra context tokens (wam.anchors; not in the paper):
+    # training needs `camera`, the calibration that projects prowam.ee_pos at each gripper anchor to its pixel
+    anchors: int = 0
+    anchor_width: int = 32  # channels of the anchor head's convolutions and queries
+    anchor_sigma: float = 0.03  # std of the target heat map, normalised image units (2 / 64: one 64-px pixel)
+    lambda_anchor: float = 1.0  # weight of the anchor heat-map cross-entropy in the stage-2 loss
+    camera: CameraConfig | None = None
     variant: str = "prowam"  # one of VARIANTS
     progress_source: str = "ss_dtpe"  # one of PROGRESS_SOURCES ("no SS-DTPE" = stateless; "time-only")
     # prowam variant: where Z_t reaches the WAM. "hpim" (the paper): only through HPIM's gate and relevance;
     # "hpim+context": also as progress tokens in the shared context (not in the paper; the earlier default here)
     progress_routing: str = "hpim"
     use_state: bool = True  # a proprioception token in the context (never into the gate)
+    # "joint": chunks of the dataset's actions; "ee": of end-effector targets (FK of the joint targets), turned
+    # back into joint targets by inverse kinematics online (wam.ee_actions; not in the paper)
+    action_space: str = "joint"
     lambda_vid: float = 1.0  # weight of L_vid (eq:wam_loss uses 1)
     mean_episode_length: float = 100.0  # training set's mean length in frames ("time_only"; set by the trainer)
     hpim: HPIMConfig = field(default_factory=HPIMConfig)
@@ -83,6 +95,13 @@ class WAMConfig:
             self.flow = FlowConfig(**self.flow)
         if isinstance(self.autoencoder, dict):
             self.autoencoder = AutoencoderConfig(**self.autoencoder)
+        if isinstance(self.camera, dict):
+            self.camera = CameraConfig(**self.camera)
+        if self.anchors < 0 or self.anchor_width < 1 or not self.anchor_sigma > 0 or not self.lambda_anchor >= 0:
+            raise ValueError(
+                f"wam.anchors ({self.anchors}) must be >= 0, wam.anchor_width ({self.anchor_width}) >= 1, "
+                f"wam.anchor_sigma ({self.anchor_sigma}) > 0 and wam.lambda_anchor ({self.lambda_anchor}) >= 0"
+            )
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
         for name in ("dim", "heads", "ffn_mult", "layers", "action_horizon", "future_frames", "frame_stride"):
             if getattr(self, name) < 1:
@@ -99,7 +118,10 @@ class WAMConfig:
             raise ValueError(f"wam.spatial_pos must be one of {SPATIAL_POS}, got {self.spatial_pos!r}")
         if self.spatial_pos == "sincos" and self.dim % 4:
             raise ValueError(f"wam.spatial_pos = 'sincos' needs wam.dim divisible by 4, got {self.dim}")
-        for name, allowed in (("variant", VARIANTS), ("progress_source", PROGRESS_SOURCES), ("latent", LATENTS)):
+        for name, allowed in (
+            ("variant", VARIANTS), ("progress_source", PROGRESS_SOURCES), ("latent", LATENTS),
+            ("action_space", ACTION_SPACES),
+        ):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"wam.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.latent == "autoencoder":
@@ -174,6 +196,10 @@ class WAMBatch:
     # (B, 1 + N_f, S, C) frozen latents of O_t and its futures, when precomputed (stage 2 caches them
     # per episode); None: the WAM encodes ``image`` and ``future_images`` itself
     latents: Tensor | None = None
+    # wam.anchors > 0, training: normalised image positions (B, K, 2) of the episode's gripper anchors and
+    # whether each counts for the frame (B, K) (wam.anchors.anchor_targets); None at inference
+    anchor_uv: Tensor | None = None
+    anchor_valid: Tensor | None = None
 
     def to(self, device: torch.device, dtype: torch.dtype | None = None) -> WAMBatch:
         """On ``device``; floating tensors also cast to ``dtype`` when given."""
@@ -285,6 +311,13 @@ class JointWAM(nn.Module):
         )
         self.keypoint_in = nn.Linear(2 + cfg.keypoint_width, d) if cfg.keypoints else None
         self.keypoint_id = nn.Parameter(torch.randn(cfg.keypoints, d) * 0.02) if cfg.keypoints else None
+        self.anchor_head = AnchorHead(text_dim, cfg.anchors, cfg.anchor_width) if cfg.anchors else None
+        self.anchor_in = nn.Linear(5 + 3, d) if cfg.anchors else None
+        self.anchor_id = nn.Parameter(torch.randn(cfg.anchors, d) * 0.02) if cfg.anchors else None
+        if cfg.anchors:  # set by the trainer from the training anchors (anchors.anchor_statistics); in checkpoints
+            self.register_buffer("anchor_height", torch.zeros(cfg.anchors))  # (K,) back-projection planes, m
+            self.register_buffer("anchor_mean", torch.zeros(3))  # (3,) normalisation of the anchor positions
+            self.register_buffer("anchor_std", torch.ones(3))
         self.action_in = nn.Linear(action_dim, d)
         self.action_pos = nn.Parameter(torch.randn(cfg.action_horizon, d) * 0.02)
         self.mot = MoT(d, cfg.heads, cfg.ffn_mult, cfg.layers)
@@ -331,6 +364,7 @@ class JointWAM(nn.Module):
             + (1 if cfg.use_state else 0)
             + (self.progress_tokens if cfg.progress_in_context else 0)
             + cfg.keypoints
+            + cfg.anchors
             + s
         )
         return Layout(context=context, current=s, future=cfg.future_frames * s, action=cfg.action_horizon)
@@ -342,7 +376,25 @@ class JointWAM(nn.Module):
         keys[:, : text_mask.shape[1]] = text_mask.bool()
         return m[None] & keys[:, None, :]  # (B, L, L)
 
-    def context_tokens(self, batch: WAMBatch, cur_latents: Tensor, z: Tensor) -> Tensor:
+    def anchors(self, batch: WAMBatch) -> tuple[Tensor, Tensor] | None:
+        """(heat-map logits (B, K, H W), positions (B, K, 2)) of the anchor head on O_t; None without one."""
+        if self.anchor_head is None:
+            return None
+        return self.anchor_head(batch.image, batch.text, batch.text_mask)
+
+    def anchor_inputs(self, uv: Tensor) -> Tensor:
+        """(B, K, 2) image positions -> (B, K, 8) token inputs: their quadratic features and, with a camera, the
+        normalised world position on each anchor's plane (zeros without one)."""
+        feats = anchor_features(uv)  # (B, K, 5)
+        if self.cfg.camera is None:
+            return torch.cat([feats, feats.new_zeros(*feats.shape[:2], 3)], dim=-1)
+        world = backproject(uv, self.cfg.camera, self.anchor_height)  # (B, K, 3)
+        return torch.cat([feats, (world - self.anchor_mean) / self.anchor_std], dim=-1)
+
+    def context_tokens(
+        self, batch: WAMBatch, cur_latents: Tensor, z: Tensor, anchor_uv: Tensor | None = None
+    ) -> Tensor:
+        """The clean context (B, C, D); ``anchor_uv`` (B, K, 2), the anchor head's output when already computed."""
         parts = [self.text_in(batch.text)]  # (B, M, D)
         if self.state_in is not None:
             parts.append(self.state_in(batch.state)[:, None])  # (B, 1, D)
@@ -351,6 +403,13 @@ class JointWAM(nn.Module):
         if self.keypoint_net is not None and self.keypoint_in is not None:
             keypoints = self.keypoint_net(self.latents.token_cells(cur_latents))  # (B, K, 2 + W)
             parts.append(self.keypoint_in(keypoints) + self.keypoint_id)  # (B, K, D)
+        if self.anchor_in is not None and self.anchor_id is not None:
+            if anchor_uv is None:
+                out = self.anchors(batch)
+                assert out is not None
+                anchor_uv = out[1]
+            # the positions only, without gradient: the head learns from its own heat-map loss
+            parts.append(self.anchor_in(self.anchor_inputs(anchor_uv.detach())) + self.anchor_id)  # (B, K, D)
         parts.append(self.latent_in(cur_latents) + self.frame_pos[0] + self.spatial_pos)  # (B, S, D)
         return torch.cat(parts, dim=1)  # (B, C, D)
 
@@ -449,7 +508,8 @@ class JointWAM(nn.Module):
         d, logit = self.gate(batch, cur, z, z_prev)
         layout = self.layout(batch.text.shape[1])
         allowed = self.allowed(layout, batch.text_mask)
-        context = self.context_tokens(batch, cur, z)
+        anchors = self.anchors(batch)
+        context = self.context_tokens(batch, cur, z, None if anchors is None else anchors[1])
 
         noise = noise or self.draw_noise(b, batch.actions.shape[-1], dev, generator)
         sigma_v, sigma_a, eps_v, eps_a = noise.sigma_v, noise.sigma_a, noise.eps_v, noise.eps_a
@@ -460,6 +520,10 @@ class JointWAM(nn.Module):
             "act": masked_mean(squared_error(v_act, self.flow.target(batch.actions, eps_a)), batch.action_valid),
             "vid": masked_mean(squared_error(v_vid, self.flow.target(fut, eps_v)), fut_valid),
         }
+        if anchors is not None and batch.anchor_uv is not None and batch.anchor_valid is not None:
+            ce = anchor_loss(anchors[0], tuple(batch.image.shape[-2:]), batch.anchor_uv, batch.anchor_valid,
+                             self.cfg.anchor_sigma)  # fmt: skip
+            parts["anchor"] = masked_mean(ce, batch.anchor_valid.any(dim=-1))
         return wam_objective(self.cfg, parts, d, logit, batch, masked_mean)
 
     # -- sampling -----------------------------------------------------------------------------
@@ -516,6 +580,8 @@ def wam_objective(
     the loss unless gate supervision is switched off.
     """
     loss = parts["act"] + cfg.lambda_vid * parts["vid"]
+    if "anchor" in parts:
+        loss = loss + cfg.lambda_anchor * parts["anchor"]
     if logit is not None:
         parts["gate"] = gate_loss(logit, batch.gate_target, batch.gate_valid, masked_mean)
         if cfg.hpim.gate_supervision:

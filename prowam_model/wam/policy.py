@@ -32,7 +32,8 @@ import torch.nn.functional as F
 from prowam_data.constants import OBS_STATE
 from prowam_model.progress.ss_dtpe import ProgressState
 from prowam_model.text import text_encoder_for
-from prowam_model.wam.data import normalizers
+from prowam_model.wam.data import joint_action_normalizer, normalizers
+from prowam_model.wam.ee_actions import EEActionSpace
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
 from prowam_model.wam.model import ProWAM, set_euler_steps
 from prowam_model.wam.runs import load_wam_run
@@ -75,6 +76,10 @@ class ProWAMPolicy:
         if euler_steps is not None:
             set_euler_steps(self.model.wam, euler_steps)
         self.state_norm, self.action_norm = normalizers(config)
+        self.joint_action_norm = joint_action_normalizer(config)  # a_{t-1} for SS-DTPE, in the dataset's units
+        # action_space = "ee": chunks of end-effector targets, joint targets by inverse kinematics (wam.ee_actions)
+        self.ee = EEActionSpace.from_dict(config["ee_actions"]) if config.get("ee_actions") else None
+        self._state_raw: np.ndarray | None = None
         self.image_key = str(config["image_key"])
         self.text_encoder = text_encoder_for(config["progress_config"])
         self.seed = seed
@@ -143,16 +148,19 @@ class ProWAMPolicy:
         if OBS_STATE not in observation:
             raise PolicyError(f"observation has no {OBS_STATE!r}")
         s = np.asarray(observation[OBS_STATE], dtype=np.float32).reshape(-1)
-        if s.shape != self.state_norm.mean.shape:
-            raise PolicyError(f"observation[{OBS_STATE!r}] has {s.shape[0]} values, the run expects "
-                              f"{self.state_norm.mean.shape[0]}")  # fmt: skip
+        expected = self.state_norm.mean.shape[0] - (3 if self.ee is not None else 0)
+        if s.shape != (expected,):
+            raise PolicyError(f"observation[{OBS_STATE!r}] has {s.shape[0]} values, the run expects {expected}")
+        self._state_raw = s
+        if self.ee is not None:  # the end effector's position appended, as in training
+            s = np.concatenate([s, self.ee.ee_position(s[None])[0]])
         return torch.from_numpy(self.state_norm(s))[None].to(self.device)
 
     # -- one tick ---------------------------------------------------------------------------
 
     def _batch(self, image: torch.Tensor, state: torch.Tensor, text: torch.Tensor, tmask: torch.Tensor,
                z: torch.Tensor) -> WAMBatch:  # fmt: skip
-        dev, a_dim = self.device, self.model.progress.encoder.action_dim
+        dev, a_dim = self.device, self.model.wam.action_dim
         return WAMBatch(
             image=image,
             future_images=torch.zeros(1, self.cfg.future_frames, *image.shape[1:], device=dev),
@@ -170,8 +178,9 @@ class ProWAMPolicy:
             gate_valid=torch.zeros(1, dtype=torch.bool, device=dev),
         )
 
-    def _plan(self, batch: WAMBatch, skip: int) -> tuple[np.ndarray, float]:
-        """Sample a chunk: its actions skip .. skip + n_action_steps - 1 in dataset units, and d_t."""
+    def _plan(self, batch: WAMBatch, skip: int, state: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """Sample a chunk: its actions skip .. skip + n_action_steps - 1 in dataset units, and d_t. With
+        end-effector chunks, ``state`` (the measured state) starts the inverse kinematics."""
         with torch.inference_mode():  # thread-local: the background sampler sets it itself
             wam = self.model.wam
             extra: dict[str, Any] = {}
@@ -179,6 +188,9 @@ class ProWAMPolicy:
                 extra = {"kv_cache": self.kv_cache, "perturb_future": self.perturb_future}
             actions, _, d = wam.sample(batch, generator=self._generator, **extra)
         chunk = self.action_norm.inverse(actions[0, skip : skip + self.n_action_steps].cpu().numpy())  # (n, A)
+        if self.ee is not None:
+            assert state is not None
+            chunk = self.ee.to_joint(chunk, state)  # (n, 9 + A_other) -> joint targets (n, A)
         return chunk, float(d[0])
 
     @torch.inference_mode()
@@ -196,16 +208,16 @@ class ProWAMPolicy:
                 chunk, self.last_gate = self._pending.result()
                 self._pending = None
             else:  # synchronous, or the first tick of an episode
-                chunk, self.last_gate = self._plan(self._batch(image, state, text, tmask, z), skip=0)
+                chunk, self.last_gate = self._plan(self._batch(image, state, text, tmask, z), 0, self._state_raw)
             self._queue = list(chunk)
         if self.async_lead and len(self._queue) == self.async_lead and self._pending is None:
             if self._executor is None:
                 self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prowam-policy")
             batch = self._batch(image, state, text, tmask, z)  # this tick's inputs; sampled while it executes
-            self._pending = self._executor.submit(self._plan, batch, self.async_lead)
+            self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw)
         chunk = np.stack(self._queue)
         executed = self._queue.pop(0)
-        self._prev_action = torch.from_numpy(self.action_norm(executed))[None].to(self.device)  # a_{t-1} next tick
+        self._prev_action = torch.from_numpy(self.joint_action_norm(executed))[None].to(self.device)  # a_{t-1}
         self._z_prev = z
         self._t += 1
         return chunk

@@ -15,6 +15,7 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from prowam_data.tomlconfig import dataclass_from, read_toml
@@ -22,7 +23,8 @@ from prowam_model import distributed as dist
 from prowam_model import training
 from prowam_model.checkpoint import CheckpointError, save_checkpoint
 from prowam_model.progress.model import load_progress_run
-from prowam_model.wam.data import FrameSampler, attach_latents, collate, prepare, wam_frames
+from prowam_model.wam.anchors import anchor_statistics
+from prowam_model.wam.data import FrameSampler, attach_anchors, attach_latents, collate, prepare, wam_frames
 from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.latents import load_autoencoder, save_autoencoder, train_autoencoder
 from prowam_model.wam.model import build_wam
@@ -133,7 +135,7 @@ def _train(
     main = dist.is_main()
     rows = dist.shard_rows(train_cfg.batch_size)  # this rank's block of the global batch
     p_config, progress_model, p_ckpt = load_progress_run(progress_run)
-    data, text = prepare(dataset, p_config, progress_model)
+    data, text = prepare(dataset, p_config, progress_model, model_cfg.action_space)
     train_ids = [int(i) for i in p_config["train_episodes"]]
     val_ids = [int(i) for i in p_config["val_episodes"]]
     train_eps = [e for e in data.episodes if e.base.episode_index in train_ids]
@@ -161,6 +163,8 @@ def _train(
         "progress_config": p_config,
         "state_norm": data.state_norm.to_dict(),
         "action_norm": data.action_norm.to_dict(),
+        **({"ee_actions": data.ee.to_dict()} if data.ee is not None else {}),
+        **({"joint_action_norm": data.joint_action_norm.to_dict()} if data.joint_action_norm is not None else {}),
         "train_episodes": train_ids,
         "val_episodes": val_ids,
     }
@@ -170,6 +174,12 @@ def _train(
     frames = wam_frames(dataset, train_eps, data.image_key, model_cfg.image_size)
     fit_latent_encoder(run, wam, frames, train_ids, progress and main)
     attach_latents(train_eps, frames, wam.latents)  # frozen: every frame's latents once, on the CPU
+    attach_anchors(dataset, train_eps, model_cfg)
+    if model_cfg.anchors and ckpt is None:  # planes and normalisation of the anchor tokens, from training anchors
+        height, mean, std = anchor_statistics(np.stack([e.anchor_pos for e in train_eps]), model_cfg.anchors)
+        wam.anchor_height.copy_(torch.from_numpy(height))
+        wam.anchor_mean.copy_(torch.from_numpy(mean))
+        wam.anchor_std.copy_(torch.from_numpy(std))
     del frames
     model.to(dev, dtype)
     if ckpt is not None:
@@ -208,7 +218,8 @@ def _train(
     losses, loop_s = training.train_loop(
         run=run, start=start, end=end, total=train_cfg.steps, step_fn=step_fn, save_fn=save_fn, sched=sched,
         log_every=train_cfg.log_every, checkpoint_every=train_cfg.checkpoint_every, desc="Training WAM",
-        postfix={"loss": "total", "act": "act", "vid": "vid"}, progress=progress,
+        postfix={"loss": "total", "act": "act", "vid": "vid", **({"anchor": "anchor"} if model_cfg.anchors else {})},
+        progress=progress,
     )  # fmt: skip
     dist.barrier()  # rank 0's last checkpoint is written before any rank returns
     return training.TrainResult(run, end, losses, train_ids, val_ids, loop_s=loop_s)

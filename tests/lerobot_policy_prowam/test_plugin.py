@@ -4,6 +4,7 @@ and acts through it."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -248,5 +249,8 @@ def test_config_errors_name_the_field(stage1: tuple[Path, Path]) -> None:
         ProWAMConfig(wam=TINY_W, backbone="fastwam", device="cpu")
     with pytest.raises(ValueError, match="backbone must be one of"):
         ProWAMConfig(backbone="large", device="cpu")
+    for wam in (dataclasses.replace(TINY_W, action_space="ee"), dataclasses.replace(TINY_W, anchors=2)):
+        with pytest.raises(ValueError, match="trained by `prowam train` and rolled out by `prowam eval --env` only"):
+            ProWAMConfig(wam=wam, device="cpu")
     with pytest.raises(ValueError, match="progress_checkpoint is required"):
         make_policy(ProWAMConfig(wam=TINY_W, device="cpu"), ds_meta=LeRobotDatasetMetadata("local/dataset", root=root))

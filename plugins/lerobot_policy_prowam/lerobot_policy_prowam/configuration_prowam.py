@@ -94,6 +94,13 @@ class ProWAMConfig(PreTrainedConfig):
             )
         if self.n_obs_steps != 1:
             raise ValueError(f"policy.n_obs_steps must be 1 (SS-DTPE carries the history), got {self.n_obs_steps}")
+        if self.wam.action_space != "joint" or self.wam.anchors:
+            raise ValueError(
+                f"policy.wam.action_space = {self.wam.action_space!r} and policy.wam.anchors = {self.wam.anchors}: "
+                "end-effector chunks and anchor heads are trained by `prowam train` and rolled out by "
+                "`prowam eval --env` only (LeRobot's dataloader has no anchor targets and its envs no IK); "
+                "use action_space = 'joint' and anchors = 0 here"
+            )
         if self.backbone == "fastwam":
             if self.wam.frame_stride % 4:
                 raise ValueError(
