@@ -48,5 +48,7 @@ def run(args: argparse.Namespace) -> int:
         folder = export_prowam_run(args.run_dir, out, args.checkpoint)
     except (CheckpointError, FileNotFoundError) as err:
         return fail(str(err))
+    except ValueError as err:  # a run the LeRobot policy cannot represent (its config says which field)
+        return fail(f"{args.run_dir}: {err}")
     print(f"wrote {folder} (lerobot-eval --policy.path={folder} --env.type=prowam_pickplace)")
     return EXIT_OK

@@ -11,6 +11,7 @@ import pinocchio as pin
 import pytest
 from wam_helpers import TINY_W
 
+from prowam_cli.main import main
 from prowam_data.constants import ACTION, EE_POS, OBS_STATE
 from prowam_data.dataset import Dataset
 from prowam_env import PickPlaceEnv
@@ -52,7 +53,9 @@ def test_a_dataset_without_gate_labels_has_no_robot(sample_dataset: Path) -> Non
         ee_action_space(Dataset(sample_dataset))
 
 
-def test_a_run_with_ee_chunks_acts_in_joint_targets(stage1: tuple[Path, Path]) -> None:
+def test_a_run_with_ee_chunks_acts_in_joint_targets(
+    stage1: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
     root, progress = stage1
     run = root.parent / "wam_ee"
     cfg = dataclasses.replace(TINY_W, action_space="ee")
@@ -69,3 +72,6 @@ def test_a_run_with_ee_chunks_acts_in_joint_targets(stage1: tuple[Path, Path]) -
     assert ((chunk[:, :7] >= lower - 1e-9) & (chunk[:, :7] <= upper + 1e-9)).all()
     env.step(chunk[0])
     env.close()
+    # LeRobot's policy has no IK: exporting the run is refused with the reason, not a traceback
+    assert main(["export", str(run), "--out", str(root.parent / "wam_ee_export")]) != 0
+    assert "rolled out by `prowam eval --env` only" in capsys.readouterr().err
