@@ -72,6 +72,11 @@ def random_wam(variant: str = "prowam", progress_routing_context: bool = False, 
         progress_routing="hpim+context" if progress_routing_context else "hpim",
         hpim=HPIMConfig(dim=16, heads=2, **hpim),
     )  # fmt: skip
+    return seeded_wam(cfg)
+
+
+def seeded_wam(cfg: WAMConfig) -> JointWAM:
+    """A JointWAM of ``cfg`` on random_batch's sizes, seeded, its adaLN blocks opened (not the zero start)."""
     torch.manual_seed(4)
     model = JointWAM(cfg, action_dim=3, state_dim=5, text_dim=10, progress_dim=12, progress_tokens=4)
     for layer in model.mot.layers:  # adaLN starts at zero (identity blocks); give the blocks something to do

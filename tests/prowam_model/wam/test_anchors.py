@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from wam_helpers import TINY_W, random_batch
+from wam_helpers import TINY_W, random_batch, seeded_wam
 
 from prowam_env.world import make_camera
 from prowam_model.episodes import DataError
@@ -170,13 +170,7 @@ def anchored_wam(lambda_anchor: float) -> JointWAM:
         latent="pooled_pixels", latent_resolution=8, latent_patch=4, anchors=2, anchor_width=8,
         lambda_anchor=lambda_anchor, camera=sample_camera(),
     )  # fmt: skip
-    torch.manual_seed(4)
-    model = JointWAM(cfg, action_dim=3, state_dim=5, text_dim=10, progress_dim=12, progress_tokens=4)
-    for layer in model.mot.layers:  # adaLN starts at zero (identity blocks); give the blocks something to do
-        for expert in (layer.video, layer.action):
-            torch.nn.init.normal_(expert.modulation.weight, std=0.05)
-            torch.nn.init.normal_(expert.modulation.bias, std=0.5)
-    return model
+    return seeded_wam(cfg)
 
 
 def test_the_wam_trains_the_head_on_its_own_loss_only() -> None:
