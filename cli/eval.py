@@ -69,6 +69,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "(0: synchronous)",
     )
     p.add_argument(
+        "--relocate-anchors",
+        action="store_true",
+        help="closed loop, runs with wam.anchors: locate the anchors again in every chunk's frame (default: keep "
+        "the episode's first frame's, before the arm covers them)",
+    )
+    p.add_argument(
         "--analysis",
         choices=("failure-stages", "future-perturbation", "attention"),
         help="stage 2: one of the paper's analyses (see above)",
@@ -191,6 +197,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         m = evaluate_closed_loop(
             args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
             progress=sys.stderr.isatty(), euler_steps=args.euler_steps, async_lead=args.async_lead,
+            anchor_latch=not args.relocate_anchors,
         )  # fmt: skip
     except (EnvSetupError, EnvError, PolicyError, ValueError) as err:
         return fail(str(err))

@@ -17,6 +17,13 @@ calibration onto the horizontal plane at that anchor's mean height in the traini
 the grasp and the release happen at a known height), and [u, v, u^2, v^2, u v, normalised world
 position] enter the WAM's context as K tokens (without gradient back into the head).
 
+With ``wam.anchor_frame`` (end-effector chunks) the chunk's positions are also expressed relative to one
+of these table positions, the current phase's anchor: the phase of frame t is the number of times the
+gripper command crossed the midpoint of its training range in a_0 .. a_{t-1-delay} (so the policy counts it
+from the commands it executed; ``wam.anchor_switch_delay`` keeps the grasp's dwell and lift on the object),
+and a chunk is "hover 15 cm above it, descend, close" wherever the cube lies. In training the
+origin is the recorded anchor's pixel back-projected the same way, online the head's.
+
 The query reads the instruction, so "the red cube" and "the blue plate" pick their own pixels. It
 is the dense, per-pixel target that lets a few hundred scenes teach the localisation a grasp needs
 (a regression of the table position from the same features reaches a fraction of that precision at
@@ -194,3 +201,31 @@ def anchor_statistics(positions: np.ndarray, anchors: int) -> tuple[np.ndarray, 
     height = np.array([np.nanmean(p[:, k, 2]) if np.isfinite(p[:, k, 2]).any() else flat[:, 2].mean()
                        for k in range(anchors)])  # fmt: skip
     return height.astype(np.float32), flat.mean(0).astype(np.float32), np.maximum(flat.std(0), 1e-3).astype(np.float32)
+
+
+def gripper_crossings(command: np.ndarray, threshold: float) -> np.ndarray:
+    """The frames i (ascending) where the gripper command (T,) is on the other side of ``threshold`` than at i-1."""
+    above = np.asarray(command, dtype=np.float64).reshape(-1) > threshold
+    return np.flatnonzero(above[1:] != above[:-1]) + 1
+
+
+def phase_at(crossings: np.ndarray | list[int], t: int, delay: int = 0) -> int:
+    """The phase of frame t: the crossings at frames i with i + 1 + delay <= t (a_i executed, then ``delay``
+    more frames)."""
+    return int(np.count_nonzero(np.asarray(crossings, dtype=np.int64) + 1 + delay <= t))
+
+
+def gripper_phases(command: np.ndarray, threshold: float, delay: int = 0) -> np.ndarray:
+    """(T,) long: ``phase_at`` of every frame, for the gripper command (T,) of one episode (0 at t = 0)."""
+    crossings = gripper_crossings(command, threshold)
+    t = np.arange(len(np.asarray(command).reshape(-1)))
+    return np.searchsorted(crossings + 1 + delay, t, side="right").astype(np.int64)
+
+
+def phase_threshold(commands: np.ndarray) -> float:
+    """The midpoint of the gripper command's range (its 1st and 99th percentiles) over the training frames."""
+    c = np.asarray(commands, dtype=np.float64).reshape(-1)
+    lo, hi = np.percentile(c, [1.0, 99.0])
+    if not hi - lo > 1e-6:
+        raise ValueError(f"wam.anchor_frame: the gripper command is constant ({lo:.6g}): no phases can be read")
+    return float((lo + hi) / 2.0)

@@ -43,6 +43,7 @@ def evaluate_closed_loop(
     progress: bool = False,
     euler_steps: int | None = None,
     async_lead: int = 0,
+    anchor_latch: bool = True,
 ) -> dict[str, Any]:
     """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
     from prowam_env.rollout import rollout
@@ -50,8 +51,9 @@ def evaluate_closed_loop(
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 for a closed-loop eval, got {episodes}")
     policy = ProWAMPolicy.from_run(
-        run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead
-    )
+        run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead,
+        anchor_latch=anchor_latch,
+    )  # fmt: skip
     env = make_env(env_name)
     try:
         result = rollout(env.unwrapped, policy, episodes, seed, video_path=video, progress=progress)
@@ -65,6 +67,7 @@ def evaluate_closed_loop(
         "n_action_steps": policy.n_action_steps,
         "euler_steps": euler_steps,
         "async_lead": async_lead,
+        "anchor_latch": anchor_latch if policy.cfg.anchors else None,
         "variant": policy.cfg.variant,
         **result.to_dict(),
     }

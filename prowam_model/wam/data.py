@@ -25,7 +25,7 @@ from prowam_data.kinematics.robots import KinematicsError
 from prowam_model.episodes import DataError, EpisodeData, load_episodes
 from prowam_model.progress.model import ProgressModel, TaskText, task_text
 from prowam_model.text import text_encoder_for
-from prowam_model.wam.anchors import anchor_targets
+from prowam_model.wam.anchors import anchor_targets, gripper_phases
 from prowam_model.wam.ee_actions import EEActionSpace
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
 
@@ -72,6 +72,7 @@ class WAMEpisode:
     anchor_uv: torch.Tensor | None = None  # (T, K, 2) wam.anchors targets (attach_anchors)
     anchor_valid: torch.Tensor | None = None  # bool (T, K)
     anchor_pos: np.ndarray | None = None  # (K, 3) world positions of the episode's anchors (NaN: none)
+    anchor_phase: torch.Tensor | None = None  # (T,) long, wam.anchor_frame: gripper-command crossings before t
 
     @property
     def length(self) -> int:
@@ -219,6 +220,8 @@ def collate(
     anchored = cfg.anchors > 0 and all(episodes[e].anchor_uv is not None for e, _ in rows)
     anchor_uv = torch.zeros(b, cfg.anchors, 2) if anchored else None
     anchor_valid = torch.zeros(b, cfg.anchors, dtype=torch.bool) if anchored else None
+    phased = cfg.anchor_frame and all(episodes[e].anchor_phase is not None for e, _ in rows)
+    anchor_phase = torch.zeros(b, dtype=torch.long) if phased else None
     tasks = []
     for i, (e, t) in enumerate(rows):
         ep = episodes[e]
@@ -240,6 +243,8 @@ def collate(
         gate_t[i], gate_v[i] = ep.gate_target[t], ep.gate_valid[t]
         if anchor_uv is not None and anchor_valid is not None:
             anchor_uv[i], anchor_valid[i] = ep.anchor_uv[t], ep.anchor_valid[t]  # type: ignore[index]
+        if anchor_phase is not None:
+            anchor_phase[i] = ep.anchor_phase[t]  # type: ignore[index]
         tasks.append(ep.base.task)
     tokens, tmask = text.batch(tasks)
     with torch.no_grad():
@@ -262,12 +267,17 @@ def collate(
         latents=latents,
         anchor_uv=anchor_uv,
         anchor_valid=anchor_valid,
+        anchor_phase=anchor_phase,
     )
 
 
-def attach_anchors(dataset: Path, episodes: list[WAMEpisode], cfg: WAMConfig) -> None:
+def attach_anchors(
+    dataset: Path, episodes: list[WAMEpisode], cfg: WAMConfig, phase_threshold: float | None = None
+) -> None:
     """wam.anchors > 0: the targets of the anchor head (``anchors.anchor_targets``) of every frame of ``episodes``,
-    from the dataset's prowam.ee_pos and prowam.anchor_gripper (``label-gates``) and ``cfg.camera``."""
+    from the dataset's prowam.ee_pos and prowam.anchor_gripper (``label-gates``) and ``cfg.camera``; with
+    wam.anchor_frame also each frame's phase, from the (normalised, end-effector) gripper command, column 9 of
+    the actions, and ``phase_threshold`` (``anchors.phase_threshold`` of the training actions)."""
     if cfg.anchors == 0:
         return
     if cfg.camera is None:
@@ -285,6 +295,11 @@ def attach_anchors(dataset: Path, episodes: list[WAMEpisode], cfg: WAMConfig) ->
         if not valid.any():
             logger.warning("%s: episode %d has no gripper anchor in view", dataset, ep.base.episode_index)
         ep.anchor_uv, ep.anchor_valid, ep.anchor_pos = torch.from_numpy(uv), torch.from_numpy(valid), where
+        if cfg.anchor_frame:
+            if phase_threshold is None or ep.action.shape[1] < 10:
+                raise DataError(f"{dataset}: wam.anchor_frame needs a gripper command (column 9 of the ee actions)")
+            phases = gripper_phases(ep.action[:, 9].numpy(), phase_threshold, cfg.anchor_switch_delay)
+            ep.anchor_phase = torch.from_numpy(phases)
 
 
 @torch.no_grad()

@@ -242,7 +242,8 @@ def evaluate_wam(
         raise DataError(f"{dataset}: none of the episodes {wanted} is in the dataset")
     cache_latents(dataset, data, held, model.wam)
     if cfg.anchors and isinstance(model.wam, JointWAM):
-        attach_anchors(dataset, held, cfg)
+        threshold = float(model.wam.phase_threshold) if cfg.anchor_frame else None
+        attach_anchors(dataset, held, cfg, threshold)
     _, action_norm = normalizers(config)
     traces = [
         trace_episode(model, cfg, ep, text, action_norm.inverse, stride, seed, cfg.mean_episode_length) for ep in held

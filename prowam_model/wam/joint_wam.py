@@ -74,6 +74,13 @@ class WAMConfig:
     anchor_sigma: float = 0.03  # std of the target heat map, normalised image units (2 / 64: one 64-px pixel)
     lambda_anchor: float = 1.0  # weight of the anchor heat-map cross-entropy in the stage-2 loss
     camera: CameraConfig | None = None
+    # with anchors and action_space = "ee": the chunk's end-effector positions relative to the table position of
+    # the anchor of the current phase (the number of gripper-command crossings so far), plus a token of the end
+    # effector's offset from it (wam.anchors; not in the paper)
+    anchor_frame: bool = False
+    # frames after a gripper-command crossing before the frame moves on to the next anchor: the grasp's dwell and
+    # lift stay relative to the object (the demonstrations here hold 8 frames, then lift for 9 to 12)
+    anchor_switch_delay: int = 0
     variant: str = "prowam"  # one of VARIANTS
     progress_source: str = "ss_dtpe"  # one of PROGRESS_SOURCES ("no SS-DTPE" = stateless; "time-only")
     # prowam variant: where Z_t reaches the WAM. "hpim" (the paper): only through HPIM's gate and relevance;
@@ -102,6 +109,13 @@ class WAMConfig:
                 f"wam.anchors ({self.anchors}) must be >= 0, wam.anchor_width ({self.anchor_width}) >= 1, "
                 f"wam.anchor_sigma ({self.anchor_sigma}) > 0 and wam.lambda_anchor ({self.lambda_anchor}) >= 0"
             )
+        if self.anchor_frame and (self.anchors < 1 or self.action_space != "ee"):
+            raise ValueError(
+                f"wam.anchor_frame needs wam.anchors >= 1 and wam.action_space = 'ee', got anchors = {self.anchors} "
+                f"and action_space = {self.action_space!r}"
+            )
+        if self.anchor_switch_delay < 0:
+            raise ValueError(f"wam.anchor_switch_delay must be >= 0 frames, got {self.anchor_switch_delay}")
         self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
         for name in ("dim", "heads", "ffn_mult", "layers", "action_horizon", "future_frames", "frame_stride"):
             if getattr(self, name) < 1:
@@ -200,6 +214,8 @@ class WAMBatch:
     # whether each counts for the frame (B, K) (wam.anchors.anchor_targets); None at inference
     anchor_uv: Tensor | None = None
     anchor_valid: Tensor | None = None
+    # wam.anchor_frame: the phase (B,) long, gripper-command crossings in a_0 .. a_{t-1-delay} (training, online)
+    anchor_phase: Tensor | None = None
 
     def to(self, device: torch.device, dtype: torch.dtype | None = None) -> WAMBatch:
         """On ``device``; floating tensors also cast to ``dtype`` when given."""
@@ -318,6 +334,12 @@ class JointWAM(nn.Module):
             self.register_buffer("anchor_height", torch.zeros(cfg.anchors))  # (K,) back-projection planes, m
             self.register_buffer("anchor_mean", torch.zeros(3))  # (3,) normalisation of the anchor positions
             self.register_buffer("anchor_std", torch.ones(3))
+        self.frame_in = nn.Linear(3 + cfg.anchors, d) if cfg.anchor_frame else None
+        if cfg.anchor_frame:  # set by the trainer from the normalisers (anchors.frame_statistics); in checkpoints
+            # rows: normalisation of the action's position columns, of the state's end-effector position
+            self.register_buffer("frame_mean", torch.zeros(2, 3))
+            self.register_buffer("frame_std", torch.ones(2, 3))
+            self.register_buffer("phase_threshold", torch.zeros(()))  # normalised gripper command (column 9)
         self.action_in = nn.Linear(action_dim, d)
         self.action_pos = nn.Parameter(torch.randn(cfg.action_horizon, d) * 0.02)
         self.mot = MoT(d, cfg.heads, cfg.ffn_mult, cfg.layers)
@@ -365,6 +387,7 @@ class JointWAM(nn.Module):
             + (self.progress_tokens if cfg.progress_in_context else 0)
             + cfg.keypoints
             + cfg.anchors
+            + (1 if cfg.anchor_frame else 0)
             + s
         )
         return Layout(context=context, current=s, future=cfg.future_frames * s, action=cfg.action_horizon)
@@ -391,10 +414,38 @@ class JointWAM(nn.Module):
         world = backproject(uv, self.cfg.camera, self.anchor_height)  # (B, K, 3)
         return torch.cat([feats, (world - self.anchor_mean) / self.anchor_std], dim=-1)
 
+    def reference(self, uv: Tensor, phase: Tensor) -> Tensor:
+        """wam.anchor_frame: the table position (B, 3) of the current phase's anchor, from image positions
+        (B, K, 2) and phases (B,) (past the last anchor: the last one)."""
+        assert self.cfg.camera is not None
+        world = backproject(uv, self.cfg.camera, self.anchor_height)  # (B, K, 3)
+        k = phase.long().clamp(0, self.cfg.anchors - 1)
+        return world[torch.arange(world.shape[0], device=world.device), k]
+
+    def reference_shift(self, ref: Tensor, action_dim: int) -> Tensor:
+        """(B, 1, A) shift that takes normalised absolute actions to the anchor frame: (p - ref) / std in the
+        position columns (normalised p is (p - mean) / std), 0 elsewhere."""
+        shift = ref.new_zeros(ref.shape[0], 1, action_dim)
+        shift[:, 0, :3] = (ref - self.frame_mean[0]) / self.frame_std[0]
+        return shift
+
+    def frame_token(self, batch: WAMBatch, ref: Tensor) -> Tensor:
+        """(B, 1, D): the end effector's offset from the reference (the state's last 3 columns) and the phase."""
+        assert self.frame_in is not None and batch.anchor_phase is not None
+        ee = batch.state[:, -3:] * self.frame_std[1] + self.frame_mean[1]  # (B, 3) world, m
+        phase = F.one_hot(batch.anchor_phase.long().clamp(0, self.cfg.anchors - 1), self.cfg.anchors)
+        return self.frame_in(torch.cat([(ee - ref) / self.anchor_std, phase.to(ee.dtype)], dim=-1))[:, None]
+
     def context_tokens(
-        self, batch: WAMBatch, cur_latents: Tensor, z: Tensor, anchor_uv: Tensor | None = None
+        self,
+        batch: WAMBatch,
+        cur_latents: Tensor,
+        z: Tensor,
+        anchor_uv: Tensor | None = None,
+        ref: Tensor | None = None,
     ) -> Tensor:
-        """The clean context (B, C, D); ``anchor_uv`` (B, K, 2), the anchor head's output when already computed."""
+        """The clean context (B, C, D); ``anchor_uv`` (B, K, 2), the anchor head's output when already computed;
+        ``ref`` (B, 3) the anchor frame's origin (wam.anchor_frame)."""
         parts = [self.text_in(batch.text)]  # (B, M, D)
         if self.state_in is not None:
             parts.append(self.state_in(batch.state)[:, None])  # (B, 1, D)
@@ -410,6 +461,10 @@ class JointWAM(nn.Module):
                 anchor_uv = out[1]
             # the positions only, without gradient: the head learns from its own heat-map loss
             parts.append(self.anchor_in(self.anchor_inputs(anchor_uv.detach())) + self.anchor_id)  # (B, K, D)
+        if self.frame_in is not None:
+            if ref is None:
+                raise ValueError("wam.anchor_frame: the context needs the reference position")
+            parts.append(self.frame_token(batch, ref))  # (B, 1, D)
         parts.append(self.latent_in(cur_latents) + self.frame_pos[0] + self.spatial_pos)  # (B, S, D)
         return torch.cat(parts, dim=1)  # (B, C, D)
 
@@ -509,15 +564,21 @@ class JointWAM(nn.Module):
         layout = self.layout(batch.text.shape[1])
         allowed = self.allowed(layout, batch.text_mask)
         anchors = self.anchors(batch)
-        context = self.context_tokens(batch, cur, z, None if anchors is None else anchors[1])
+        actions, ref = batch.actions, None
+        if self.cfg.anchor_frame:  # the recorded anchors' positions (the head's are its own loss's business)
+            if batch.anchor_uv is None or batch.anchor_phase is None:
+                raise ValueError("wam.anchor_frame: the training batch needs anchor_uv and anchor_phase")
+            ref = self.reference(batch.anchor_uv, batch.anchor_phase)  # (B, 3)
+            actions = actions - self.reference_shift(ref, actions.shape[-1])  # (B, H_a, A) in the anchor frame
+        context = self.context_tokens(batch, cur, z, None if anchors is None else anchors[1], ref)
 
-        noise = noise or self.draw_noise(b, batch.actions.shape[-1], dev, generator)
+        noise = noise or self.draw_noise(b, actions.shape[-1], dev, generator)
         sigma_v, sigma_a, eps_v, eps_a = noise.sigma_v, noise.sigma_a, noise.eps_v, noise.eps_a
         noisy_v = self.flow.noise(fut, eps_v, sigma_v)
-        noisy_a = self.flow.noise(batch.actions, eps_a, sigma_a)
+        noisy_a = self.flow.noise(actions, eps_a, sigma_a)
         v_vid, v_act, _ = self.velocities(context, noisy_v, noisy_a, sigma_v, sigma_a, layout, allowed, z, d)
         parts = {
-            "act": masked_mean(squared_error(v_act, self.flow.target(batch.actions, eps_a)), batch.action_valid),
+            "act": masked_mean(squared_error(v_act, self.flow.target(actions, eps_a)), batch.action_valid),
             "vid": masked_mean(squared_error(v_vid, self.flow.target(fut, eps_v)), fut_valid),
         }
         if anchors is not None and batch.anchor_uv is not None and batch.anchor_valid is not None:
@@ -536,6 +597,7 @@ class JointWAM(nn.Module):
         record: dict[str, list[Tensor]] | None = None,
         kv_cache: bool = True,
         perturb_future: Callable[[Tensor], Tensor] | None = None,
+        anchor_uv: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Euler sampling of both streams from noise: actions (B, H_a, A), future latents (B, F, C), d_t (B,).
 
@@ -543,6 +605,7 @@ class JointWAM(nn.Module):
         the context's keys and values are computed once for all Euler steps (the same result, within float
         rounding: the clean context attends to itself alone). ``perturb_future`` (the "does imagination
         help" analysis) rewrites the future latents (B, F, C) the actions attend to before every step.
+        ``anchor_uv`` (B, K, 2) replaces the anchor head's positions (a policy that keeps the first frame's).
         """
         b, dev = batch.image.shape[0], batch.image.device
         cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
@@ -550,7 +613,16 @@ class JointWAM(nn.Module):
         d, _ = self.gate(batch, cur, z, z_prev)  # once per frame, shared by every Euler step
         layout = self.layout(batch.text.shape[1])
         allowed = self.allowed(layout, batch.text_mask)
-        context = self.context_tokens(batch, cur, z)
+        if anchor_uv is None and self.anchor_head is not None:
+            found = self.anchors(batch)
+            anchor_uv = None if found is None else found[1]  # (B, K, 2)
+        ref = None
+        if self.cfg.anchor_frame:
+            assert anchor_uv is not None
+            if batch.anchor_phase is None:
+                raise ValueError("wam.anchor_frame: sampling needs the batch's anchor_phase")
+            ref = self.reference(anchor_uv, batch.anchor_phase)  # (B, 3)
+        context = self.context_tokens(batch, cur, z, anchor_uv, ref)
         x_v = torch.randn(b, layout.future, self.latents.channels, device=dev, generator=generator)
         x_a = torch.randn(b, self.cfg.action_horizon, self.action_dim, device=dev, generator=generator)
         cache = self.context_cache(context, layout, allowed) if kv_cache else None
@@ -563,6 +635,8 @@ class JointWAM(nn.Module):
                                               cache=cache)  # fmt: skip
             x_v = self.flow.step(x_v, v_vid, delta)
             x_a = self.flow.step(x_a, v_act, delta)
+        if ref is not None:
+            x_a = x_a + self.reference_shift(ref, x_a.shape[-1])  # back to normalised absolute targets
         return x_a, x_v, d
 
 

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from prowam_data.constants import OBS_STATE
 from prowam_model.progress.ss_dtpe import ProgressState
 from prowam_model.text import text_encoder_for
+from prowam_model.wam.anchors import phase_at
 from prowam_model.wam.data import joint_action_normalizer, normalizers
 from prowam_model.wam.ee_actions import EEActionSpace
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
@@ -56,6 +57,7 @@ class ProWAMPolicy:
         euler_steps: int | None = None,
         async_lead: int = 0,
         kv_cache: bool = True,
+        anchor_latch: bool = True,
     ) -> None:
         self.model = model.to(device).eval()
         self.config = config
@@ -80,6 +82,13 @@ class ProWAMPolicy:
         # action_space = "ee": chunks of end-effector targets, joint targets by inverse kinematics (wam.ee_actions)
         self.ee = EEActionSpace.from_dict(config["ee_actions"]) if config.get("ee_actions") else None
         self._state_raw: np.ndarray | None = None
+        # wam.anchors: keep the anchor head's positions from the episode's first frame (the scene before the arm
+        # covers it) instead of locating the anchors again in every chunk's frame
+        self.anchor_latch = anchor_latch
+        self._gripper_threshold: float | None = None  # wam.anchor_frame: the phase's threshold, dataset units
+        if self.cfg.anchor_frame and self.ee is not None:
+            thr = float(self.model.wam.phase_threshold)
+            self._gripper_threshold = thr * float(self.action_norm.std[9]) + float(self.action_norm.mean[9])
         self.image_key = str(config["image_key"])
         self.text_encoder = text_encoder_for(config["progress_config"])
         self.seed = seed
@@ -114,6 +123,10 @@ class ProWAMPolicy:
         self._queue: list[np.ndarray] = []
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
         self.last_gate: float | None = None
+        self._phase = 0  # wam.anchor_frame: the phase the next chunk starts in (anchors.phase_at)
+        self._above: bool | None = None
+        self._crossings: list[int] = []  # ticks whose executed gripper command crossed the threshold
+        self._anchor_uv: torch.Tensor | None = None  # anchor_latch: the first frame's anchor positions
 
     # -- inputs -----------------------------------------------------------------------------
 
@@ -176,6 +189,7 @@ class ProWAMPolicy:
             action_valid=torch.zeros(1, self.cfg.action_horizon, dtype=torch.bool, device=dev),
             gate_target=torch.zeros(1, device=dev),
             gate_valid=torch.zeros(1, dtype=torch.bool, device=dev),
+            anchor_phase=torch.tensor([self._phase], device=dev) if self.cfg.anchor_frame else None,
         )
 
     def _plan(self, batch: WAMBatch, skip: int, state: np.ndarray | None = None) -> tuple[np.ndarray, float]:
@@ -186,6 +200,10 @@ class ProWAMPolicy:
             extra: dict[str, Any] = {}
             if isinstance(wam, JointWAM):  # the small backbone's options
                 extra = {"kv_cache": self.kv_cache, "perturb_future": self.perturb_future}
+                if self.anchor_latch and wam.anchor_head is not None:
+                    if self._anchor_uv is None:  # the episode's first chunk
+                        self._anchor_uv = wam.anchor_head(batch.image, batch.text, batch.text_mask)[1]
+                    extra["anchor_uv"] = self._anchor_uv
             actions, _, d = wam.sample(batch, generator=self._generator, **extra)
         chunk = self.action_norm.inverse(actions[0, skip : skip + self.n_action_steps].cpu().numpy())  # (n, A)
         if self.ee is not None:
@@ -217,6 +235,12 @@ class ProWAMPolicy:
             self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw)
         chunk = np.stack(self._queue)
         executed = self._queue.pop(0)
+        if self._gripper_threshold is not None and self.ee is not None:  # the phase the next chunk starts in
+            above = bool(executed[self.ee.other_cols[0]] > self._gripper_threshold)
+            if self._above is not None and above != self._above:
+                self._crossings.append(self._t)
+            self._above = above
+            self._phase = phase_at(self._crossings, self._t + 1, self.cfg.anchor_switch_delay)
         self._prev_action = torch.from_numpy(self.joint_action_norm(executed))[None].to(self.device)  # a_{t-1}
         self._z_prev = z
         self._t += 1

@@ -23,7 +23,7 @@ from prowam_model import distributed as dist
 from prowam_model import training
 from prowam_model.checkpoint import CheckpointError, save_checkpoint
 from prowam_model.progress.model import load_progress_run
-from prowam_model.wam.anchors import anchor_statistics
+from prowam_model.wam.anchors import anchor_statistics, phase_threshold
 from prowam_model.wam.data import FrameSampler, attach_anchors, attach_latents, collate, prepare, wam_frames
 from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.latents import load_autoencoder, save_autoencoder, train_autoencoder
@@ -174,12 +174,21 @@ def _train(
     frames = wam_frames(dataset, train_eps, data.image_key, model_cfg.image_size)
     fit_latent_encoder(run, wam, frames, train_ids, progress and main)
     attach_latents(train_eps, frames, wam.latents)  # frozen: every frame's latents once, on the CPU
-    attach_anchors(dataset, train_eps, model_cfg)
+    threshold = None
+    if model_cfg.anchor_frame:  # the gripper command's midpoint (normalised), from the training frames
+        if action_dim < 10:
+            raise CheckpointError(f"{dataset}: wam.anchor_frame needs a gripper command in the actions")
+        threshold = phase_threshold(torch.cat([e.action[:, 9] for e in train_eps]).numpy())
+    attach_anchors(dataset, train_eps, model_cfg, threshold)
     if model_cfg.anchors and ckpt is None:  # planes and normalisation of the anchor tokens, from training anchors
         height, mean, std = anchor_statistics(np.stack([e.anchor_pos for e in train_eps]), model_cfg.anchors)
         wam.anchor_height.copy_(torch.from_numpy(height))
         wam.anchor_mean.copy_(torch.from_numpy(mean))
         wam.anchor_std.copy_(torch.from_numpy(std))
+    if model_cfg.anchor_frame and ckpt is None:  # the normalisers of the positions the anchor frame shifts
+        wam.frame_mean.copy_(torch.from_numpy(np.stack([data.action_norm.mean[:3], data.state_norm.mean[-3:]])))
+        wam.frame_std.copy_(torch.from_numpy(np.stack([data.action_norm.std[:3], data.state_norm.std[-3:]])))
+        wam.phase_threshold.fill_(float(threshold))  # type: ignore[arg-type]
     del frames
     model.to(dev, dtype)
     if ckpt is not None:

@@ -8,8 +8,10 @@ from pathlib import Path
 import torch
 
 from prowam_cli.main import main
+from prowam_env.world import make_camera
 from prowam_model.progress.ss_dtpe import SSDTPEConfig
 from prowam_model.progress.train import TrainConfig, train_progress
+from prowam_model.wam.anchors import CameraConfig
 from prowam_model.wam.flow import FlowConfig
 from prowam_model.wam.hpim import HPIMConfig
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
@@ -84,3 +86,12 @@ def seeded_wam(cfg: WAMConfig) -> JointWAM:
             torch.nn.init.normal_(expert.modulation.weight, std=0.05)
             torch.nn.init.normal_(expert.modulation.bias, std=0.5)
     return model
+
+
+def sample_camera() -> CameraConfig:
+    """The calibration of the camera the sample's generator renders with."""
+    cam = make_camera()
+    return CameraConfig(
+        width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+        T_world_camera=cam.oMc.homogeneous.tolist(),
+    )  # fmt: skip

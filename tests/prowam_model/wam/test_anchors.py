@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from wam_helpers import TINY_W, random_batch, seeded_wam
+from wam_helpers import TINY_W, random_batch, sample_camera, seeded_wam
 
 from prowam_env.world import make_camera
 from prowam_model.episodes import DataError
@@ -27,14 +27,6 @@ from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.train import WAMTrainConfig, load_wam_config, train_wam
 
 REPO = Path(__file__).resolve().parents[3]
-
-
-def sample_camera() -> CameraConfig:
-    cam = make_camera()
-    return CameraConfig(
-        width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
-        T_world_camera=cam.oMc.homogeneous.tolist(),
-    )  # fmt: skip
 
 
 def test_projection_matches_the_generators_camera() -> None:
