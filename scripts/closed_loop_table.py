@@ -107,12 +107,15 @@ def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, ou
     ckpt = last_checkpoint(run) if run.exists() else None
     if ckpt is None or int(ckpt.name) < steps:
         resume = ckpt is not None
-        if run.exists() and not resume:
+        if run.exists() and not resume:  # nothing to resume: a run that died before its first checkpoint
             import shutil
 
-            shutil.rmtree(run)  # nothing to resume: a run that died before its first checkpoint
+            for path in run.iterdir():  # all but a fitted autoencoder (train_wam reuses one of the same config)
+                if path.name != "autoencoder":
+                    shutil.rmtree(path) if path.is_dir() else path.unlink()
+            resume = (run / "autoencoder").is_dir()  # start from step 0 with that autoencoder
         print(
-            f"[{row}] training {steps} steps x {batch}" + (f", resuming at {ckpt.name}" if resume else ""), flush=True
+            f"[{row}] training {steps} steps x {batch}" + (f", resuming at {ckpt.name}" if ckpt else ""), flush=True
         )
         _timed(out, train_wam, args.dataset, run, args.progress, model_cfg, train_cfg, resume=resume, progress=True)
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
