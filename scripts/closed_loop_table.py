@@ -114,9 +114,7 @@ def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, ou
                 if path.name != "autoencoder":
                     shutil.rmtree(path) if path.is_dir() else path.unlink()
             resume = (run / "autoencoder").is_dir()  # start from step 0 with that autoencoder
-        print(
-            f"[{row}] training {steps} steps x {batch}" + (f", resuming at {ckpt.name}" if ckpt else ""), flush=True
-        )
+        print(f"[{row}] training {steps} steps x {batch}" + (f", resuming at {ckpt.name}" if ckpt else ""), flush=True)
         _timed(out, train_wam, args.dataset, run, args.progress, model_cfg, train_cfg, resume=resume, progress=True)
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     by_step = {r["step"]: r["total"] for r in rows}  # a resumed run logs some steps twice: keep the last

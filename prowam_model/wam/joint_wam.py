@@ -335,7 +335,7 @@ class JointWAM(nn.Module):
             self.register_buffer("anchor_mean", torch.zeros(3))  # (3,) normalisation of the anchor positions
             self.register_buffer("anchor_std", torch.ones(3))
         self.frame_in = nn.Linear(3 + cfg.anchors, d) if cfg.anchor_frame else None
-        if cfg.anchor_frame:  # set by the trainer from the normalisers (anchors.frame_statistics); in checkpoints
+        if cfg.anchor_frame:  # set by the trainer from the data's normalisers (wam.train); in checkpoints
             # rows: normalisation of the action's position columns, of the state's end-effector position
             self.register_buffer("frame_mean", torch.zeros(2, 3))
             self.register_buffer("frame_std", torch.ones(2, 3))

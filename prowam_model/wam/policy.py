@@ -123,10 +123,15 @@ class ProWAMPolicy:
         self._queue: list[np.ndarray] = []
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
         self.last_gate: float | None = None
-        self._phase = 0  # wam.anchor_frame: the phase the next chunk starts in (anchors.phase_at)
-        self._above: bool | None = None
+        self._above: bool | None = None  # wam.anchor_frame: the last executed gripper command above the threshold
         self._crossings: list[int] = []  # ticks whose executed gripper command crossed the threshold
         self._anchor_uv: torch.Tensor | None = None  # anchor_latch: the first frame's anchor positions
+
+    @property
+    def phase(self) -> int:
+        """wam.anchor_frame: the phase a chunk sampled at this tick starts in (``anchors.phase_at`` of the
+        executed gripper commands)."""
+        return phase_at(self._crossings, self._t, self.cfg.anchor_switch_delay)
 
     # -- inputs -----------------------------------------------------------------------------
 
@@ -189,7 +194,7 @@ class ProWAMPolicy:
             action_valid=torch.zeros(1, self.cfg.action_horizon, dtype=torch.bool, device=dev),
             gate_target=torch.zeros(1, device=dev),
             gate_valid=torch.zeros(1, dtype=torch.bool, device=dev),
-            anchor_phase=torch.tensor([self._phase], device=dev) if self.cfg.anchor_frame else None,
+            anchor_phase=torch.tensor([self.phase], device=dev) if self.cfg.anchor_frame else None,
         )
 
     def _plan(self, batch: WAMBatch, skip: int, state: np.ndarray | None = None) -> tuple[np.ndarray, float]:
@@ -240,7 +245,6 @@ class ProWAMPolicy:
             if self._above is not None and above != self._above:
                 self._crossings.append(self._t)
             self._above = above
-            self._phase = phase_at(self._crossings, self._t + 1, self.cfg.anchor_switch_delay)
         self._prev_action = torch.from_numpy(self.joint_action_norm(executed))[None].to(self.device)  # a_{t-1}
         self._z_prev = z
         self._t += 1

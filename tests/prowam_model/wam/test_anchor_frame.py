@@ -121,7 +121,7 @@ def test_a_run_in_the_anchor_frame_counts_phases_as_training_does(stage1: tuple[
         obs, info = env.reset(seed=1000)
         phases, commands, anchors = [], [], []
         for _ in range(24):
-            phases.append(policy._phase)  # the phase this tick's chunk (if one is sampled) starts in
+            phases.append(policy.phase)  # the phase this tick's chunk (if one is sampled) starts in
             a = policy.act(obs, info["task"])[0]
             anchors.append(policy._anchor_uv)
             commands.append(a[policy.ee.other_cols[0]])  # type: ignore[union-attr]
