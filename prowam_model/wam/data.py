@@ -26,7 +26,7 @@ from prowam_model.episodes import DataError, EpisodeData, load_episodes
 from prowam_model.progress.model import ProgressModel, TaskText, task_text
 from prowam_model.text import text_encoder_for
 from prowam_model.wam.anchors import anchor_targets, gripper_phases
-from prowam_model.wam.ee_actions import EEActionSpace
+from prowam_model.wam.ee_actions import GRIPPER_COLUMN, EEActionSpace
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
 
 logger = logging.getLogger(__name__)
@@ -276,8 +276,8 @@ def attach_anchors(
 ) -> None:
     """wam.anchors > 0: the targets of the anchor head (``anchors.anchor_targets``) of every frame of ``episodes``,
     from the dataset's prowam.ee_pos and prowam.anchor_gripper (``label-gates``) and ``cfg.camera``; with
-    wam.anchor_frame also each frame's phase, from the (normalised, end-effector) gripper command, column 9 of
-    the actions, and ``phase_threshold`` (``anchors.phase_threshold`` of the training actions)."""
+    wam.anchor_frame also each frame's phase, from the (normalised, end-effector) gripper command (GRIPPER_COLUMN
+    of the actions), and ``phase_threshold`` (``anchors.phase_threshold`` of the training actions)."""
     if cfg.anchors == 0:
         return
     if cfg.camera is None:
@@ -296,9 +296,9 @@ def attach_anchors(
             logger.warning("%s: episode %d has no gripper anchor in view", dataset, ep.base.episode_index)
         ep.anchor_uv, ep.anchor_valid, ep.anchor_pos = torch.from_numpy(uv), torch.from_numpy(valid), where
         if cfg.anchor_frame:
-            if phase_threshold is None or ep.action.shape[1] < 10:
-                raise DataError(f"{dataset}: wam.anchor_frame needs a gripper command (column 9 of the ee actions)")
-            phases = gripper_phases(ep.action[:, 9].numpy(), phase_threshold, cfg.anchor_switch_delay)
+            if phase_threshold is None or ep.action.shape[1] <= GRIPPER_COLUMN:
+                raise DataError(f"{dataset}: wam.anchor_frame needs a gripper command (a dim after the arm's)")
+            phases = gripper_phases(ep.action[:, GRIPPER_COLUMN].numpy(), phase_threshold, cfg.anchor_switch_delay)
             ep.anchor_phase = torch.from_numpy(phases)
 
 

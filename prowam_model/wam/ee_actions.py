@@ -27,6 +27,7 @@ from prowam_data.kinematics.fk import ee_placements, ee_positions
 from prowam_data.kinematics.robots import KinematicsError, Robot, load_robot
 
 ACTION_SPACES = ("joint", "ee")
+GRIPPER_COLUMN = 9  # the first "other" dim of an end-effector action (after p and two rotation columns)
 
 
 class EEActionSpace:
@@ -49,7 +50,7 @@ class EEActionSpace:
 
     @property
     def dim(self) -> int:
-        return 9 + len(self.other_cols)
+        return GRIPPER_COLUMN + len(self.other_cols)
 
     def to_dict(self) -> dict[str, Any]:
         return {

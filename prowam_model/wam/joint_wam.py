@@ -339,7 +339,8 @@ class JointWAM(nn.Module):
             # rows: normalisation of the action's position columns, of the state's end-effector position
             self.register_buffer("frame_mean", torch.zeros(2, 3))
             self.register_buffer("frame_std", torch.ones(2, 3))
-            self.register_buffer("phase_threshold", torch.zeros(()))  # normalised gripper command (column 9)
+            # the phase's threshold on the normalised gripper command (ee_actions.GRIPPER_COLUMN)
+            self.register_buffer("phase_threshold", torch.zeros(()))
         self.action_in = nn.Linear(action_dim, d)
         self.action_pos = nn.Parameter(torch.randn(cfg.action_horizon, d) * 0.02)
         self.mot = MoT(d, cfg.heads, cfg.ffn_mult, cfg.layers)

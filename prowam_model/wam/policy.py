@@ -34,7 +34,7 @@ from prowam_model.progress.ss_dtpe import ProgressState
 from prowam_model.text import text_encoder_for
 from prowam_model.wam.anchors import phase_at
 from prowam_model.wam.data import joint_action_normalizer, normalizers
-from prowam_model.wam.ee_actions import EEActionSpace
+from prowam_model.wam.ee_actions import GRIPPER_COLUMN, EEActionSpace
 from prowam_model.wam.joint_wam import JointWAM, WAMBatch, WAMConfig
 from prowam_model.wam.model import ProWAM, set_euler_steps
 from prowam_model.wam.runs import load_wam_run
@@ -88,7 +88,8 @@ class ProWAMPolicy:
         self._gripper_threshold: float | None = None  # wam.anchor_frame: the phase's threshold, dataset units
         if self.cfg.anchor_frame and self.ee is not None:
             thr = float(self.model.wam.phase_threshold)
-            self._gripper_threshold = thr * float(self.action_norm.std[9]) + float(self.action_norm.mean[9])
+            mean, std = float(self.action_norm.mean[GRIPPER_COLUMN]), float(self.action_norm.std[GRIPPER_COLUMN])
+            self._gripper_threshold = thr * std + mean
         self.image_key = str(config["image_key"])
         self.text_encoder = text_encoder_for(config["progress_config"])
         self.seed = seed

@@ -25,6 +25,7 @@ from prowam_model.checkpoint import CheckpointError, save_checkpoint
 from prowam_model.progress.model import load_progress_run
 from prowam_model.wam.anchors import anchor_statistics, phase_threshold
 from prowam_model.wam.data import FrameSampler, attach_anchors, attach_latents, collate, prepare, wam_frames
+from prowam_model.wam.ee_actions import GRIPPER_COLUMN
 from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.latents import load_autoencoder, save_autoencoder, train_autoencoder
 from prowam_model.wam.model import build_wam
@@ -176,9 +177,9 @@ def _train(
     attach_latents(train_eps, frames, wam.latents)  # frozen: every frame's latents once, on the CPU
     threshold = None
     if model_cfg.anchor_frame:  # the gripper command's midpoint (normalised), from the training frames
-        if action_dim < 10:
+        if action_dim <= GRIPPER_COLUMN:
             raise CheckpointError(f"{dataset}: wam.anchor_frame needs a gripper command in the actions")
-        threshold = phase_threshold(torch.cat([e.action[:, 9] for e in train_eps]).numpy())
+        threshold = phase_threshold(torch.cat([e.action[:, GRIPPER_COLUMN] for e in train_eps]).numpy())
     attach_anchors(dataset, train_eps, model_cfg, threshold)
     if model_cfg.anchors and ckpt is None:  # planes and normalisation of the anchor tokens, from training anchors
         height, mean, std = anchor_statistics(np.stack([e.anchor_pos for e in train_eps]), model_cfg.anchors)
