@@ -13,8 +13,9 @@ mask, SS-DTPE tokens in the context) with HPIM's bias ``lambda l, h: hpim.log_be
 Differences from the small backbone: the future frames are pixel frames (4 per latent frame, at
 ``frame_stride / 4``), flow matching is LeRobot's (its shifts and loss weights in
 ``FastWAMBackboneConfig``, Euler steps ``num_inference_steps``), the training noise is drawn from
-torch's global RNG (LeRobot's code; the ``generator`` argument seeds sampling only), and only the
-``ss_dtpe`` progress source and the ``action_future`` modulation path exist.
+torch's global RNG (LeRobot's code; the ``generator`` argument seeds sampling only). The ablation
+switches are the small backbone's: every ``wam.progress_source`` (the "stateless" stand-in reads
+the current frame's VAE latent tokens) and every ``hpim.path`` (``fastwam_backbone.Modulation``).
 """
 
 from __future__ import annotations
@@ -26,9 +27,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from prowam_model.wam.fastwam_backbone import FastWAMBackboneConfig, build_fastwam_backbone
+from prowam_model.wam.fastwam_backbone import FastWAMBackboneConfig, Modulation, build_fastwam_backbone
 from prowam_model.wam.hpim import HPIM
-from prowam_model.wam.joint_wam import WAMBatch, WAMConfig, WAMOutput, wam_objective
+from prowam_model.wam.joint_wam import (
+    WAMBatch,
+    WAMConfig,
+    WAMOutput,
+    progress_sources,
+    source_progress,
+    wam_objective,
+)
 
 
 def backbone_config(
@@ -60,12 +68,6 @@ class FastJointWAM(nn.Module):
         progress_tokens: int,
     ) -> None:
         super().__init__()
-        if cfg.uses_progress and cfg.progress_source != "ss_dtpe":
-            raise ValueError(
-                f"backbone 'fastwam' supports wam.progress_source 'ss_dtpe' only, got {cfg.progress_source!r}"
-            )
-        if cfg.uses_hpim and cfg.hpim.path != "action_future":
-            raise ValueError(f"backbone 'fastwam' supports hpim.path 'action_future' only, got {cfg.hpim.path!r}")
         self.cfg = cfg
         self.fcfg = backbone_config(cfg, fastwam, action_dim, state_dim, progress_dim)
         self.action_dim, self.state_dim, self.text_dim = action_dim, state_dim, text_dim
@@ -81,6 +83,13 @@ class FastJointWAM(nn.Module):
         )  # video_dim = the video expert's width, obs_dim = the VAE's latent channels
         if self.hpim is not None:
             self.hpim.to(self.backbone.device)
+        # the "stateless" / "time_only" stand-ins for SS-DTPE's Z_t (None with ss_dtpe)
+        self.stateless, self.time_progress = progress_sources(
+            cfg, f.latent_dim, action_dim, text_dim, progress_tokens, progress_dim
+        )
+        for module in (self.stateless, self.time_progress):
+            if module is not None:
+                module.to(self.backbone.device)
 
     # -- pieces -------------------------------------------------------------------------------
 
@@ -98,16 +107,19 @@ class FastJointWAM(nn.Module):
         latents = self.backbone.encode_frames(self._frames(image[:, None]))  # (B, z, 1, h, w)
         return latents.flatten(2).transpose(1, 2).float()  # (B, h w, z)
 
-    def gate(self, batch: WAMBatch, cur_tokens: Tensor) -> tuple[Tensor, Tensor | None]:
+    def progress(self, batch: WAMBatch, cur_tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """(Z_t, Z_{t-1}) (B, P, D_p) from ``wam.progress_source``."""
+        return source_progress(self.cfg, self.stateless, self.time_progress, batch, cur_tokens)
+
+    def gate(self, batch: WAMBatch, cur_tokens: Tensor, z: Tensor, z_prev: Tensor) -> tuple[Tensor, Tensor | None]:
         """d_t (B,) and its logit (None when fixed or without HPIM); once per frame."""
-        z = batch.z
         if self.hpim is None:
             return torch.zeros(z.shape[0], device=z.device), None
-        logit = self.hpim.gate_logit(cur_tokens, batch.text, batch.text_mask, z, batch.z_prev)
+        logit = self.hpim.gate_logit(cur_tokens, batch.text, batch.text_mask, z, z_prev)
         return self.hpim.gate_from_logit(logit, z.shape[0], z.device), logit
 
-    def future_bias(self, z: Tensor, d: Tensor, record: dict[str, list[Tensor]] | None = None):
-        """HPIM's per-layer bias callback, log(beta^l + eps) (B, F); None without HPIM."""
+    def future_bias(self, z: Tensor, d: Tensor, record: dict[str, list[Tensor]] | None = None) -> Modulation | None:
+        """HPIM's per-layer bias, log(beta^l + eps) (B, F), on ``hpim.path``; None without HPIM."""
         hpim = self.hpim
         if hpim is None:
             return None
@@ -118,7 +130,11 @@ class FastJointWAM(nn.Module):
                 record.setdefault("omega", []).append(omega.detach())
             return torch.log(hpim.beta(layer, omega, d) + hpim.cfg.eps)
 
-        return bias
+        def current(layer: int) -> Tensor:  # action_visual: omega = 1 on the current frame's keys
+            return torch.log(hpim.eta[layer] + hpim.cfg.eps).expand(z.shape[0])  # (B,)
+
+        path = hpim.cfg.path
+        return Modulation(bias, path, current if path == "action_visual" else None)
 
     def _context(self, batch: WAMBatch) -> tuple[Tensor, Tensor]:
         return self.text_in(batch.text), batch.text_mask  # (B, M, D_ctx), (B, M)
@@ -146,10 +162,12 @@ class FastJointWAM(nn.Module):
         }
         if self.cfg.use_state:
             sample["proprio"] = batch.state[:, None]  # (B, 1, D_s): LeRobot reads row 0
+        cur = self.current_tokens(batch.image)  # (B, h w, z)
+        z, z_prev = self.progress(batch, cur)
         if self.cfg.progress_in_context:
-            sample["progress"] = batch.z  # (B, P, D_p): appended to the text context
-        d, logit = self.gate(batch, self.current_tokens(batch.image))
-        out = self.backbone.losses(sample, future_bias=self.future_bias(batch.z, d))
+            sample["progress"] = z  # (B, P, D_p): appended to the text context
+        d, logit = self.gate(batch, cur, z, z_prev)
+        out = self.backbone.losses(sample, future_bias=self.future_bias(z, d))
         return wam_objective(self.cfg, {"act": out["loss_act"], "vid": out["loss_vid"]}, d, logit, batch)
 
     # -- sampling -----------------------------------------------------------------------------
@@ -165,7 +183,9 @@ class FastJointWAM(nn.Module):
         seed = None
         if generator is not None:
             seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator, device=generator.device))
-        d, _ = self.gate(batch, self.current_tokens(batch.image))
+        cur = self.current_tokens(batch.image)  # (B, h w, z)
+        z, z_prev = self.progress(batch, cur)
+        d, _ = self.gate(batch, cur, z, z_prev)
         context, context_mask = self._context(batch)
         out = self.backbone.infer_chunk(
             self._frames(batch.image[:, None])[:, :, 0],  # (B, 3, H', W')
@@ -173,9 +193,9 @@ class FastJointWAM(nn.Module):
             context_mask,
             action_horizon=self.fcfg.action_horizon,
             num_video_frames=self.fcfg.num_video_frames,
-            progress=batch.z if self.cfg.progress_in_context else None,
+            progress=z if self.cfg.progress_in_context else None,
             proprio=batch.state if self.cfg.use_state else None,
-            future_bias=self.future_bias(batch.z, d, record),
+            future_bias=self.future_bias(z, d, record),
             num_inference_steps=self.fcfg.num_inference_steps,
             seed=seed,
         )

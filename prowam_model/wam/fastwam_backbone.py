@@ -30,7 +30,10 @@ Sequence of one MoT layer (B samples, video expert first, as LeRobot concatenate
 
 ``future_bias(l, h_future)`` receives layer l's input video states of the future tokens
 (B, F, D_video), F = future latent frames x spatial tokens, and returns log(beta + eps) (B, F);
-ProWAM passes ``lambda l, h: hpim.log_beta(l, h, z, d)``.
+ProWAM passes ``lambda l, h: hpim.log_beta(l, h, z, d)``. A ``Modulation`` wraps it with HPIM's
+path (``hpim.path``): ``"action_future"`` (the table above), ``"all_future"`` (the bias on every
+row that may see the future keys: future video rows too) or ``"action_visual"`` (also
+log(eta_l + eps) on action -> current-frame logits).
 
 Weights come from local folders only (``FastWAMBackboneConfig``): LeRobot's
 ``lerobot/fastwam_base`` checkpoint (both experts), the ``Wan-AI/Wan2.2-TI2V-5B-Diffusers``
@@ -56,6 +59,7 @@ from lerobot.policies.fastwam.wan.video_dit import WanVideoDiT
 from torch import Tensor, nn
 
 from prowam_data.tomlconfig import from_table, to_table
+from prowam_model.wam.hpim import PATHS, modulation_bias
 
 logger = logging.getLogger(__name__)
 
@@ -75,13 +79,40 @@ class WeightsNotFoundError(FileNotFoundError):
 # ---------------------------------------------------------------------------------------------
 
 
-def future_bias_mask(allowed: Tensor, log_beta: Tensor, action_rows: slice, future_cols: slice) -> Tensor:
-    """Float attention mask (B, 1, L, L): 0 where ``allowed``, -inf where not, plus
-    ``log_beta`` (B, F) on [action_rows, future_cols] (eq:hpim_logit_modulation)."""
-    b, n = log_beta.shape[0], allowed.shape[0]
-    bias = torch.zeros(b, 1, n, n, dtype=log_beta.dtype, device=allowed.device)  # (B, 1, L, L)
-    bias[:, 0, action_rows, future_cols] = log_beta[:, None, :]  # same bias for every action query
-    return bias.masked_fill(~allowed.to(device=bias.device), float("-inf"))
+@dataclass(frozen=True)
+class Modulation:
+    """HPIM's bias with its path: ``future(l, h_future)`` -> log(beta^l + eps) (B, F) on the future keys
+    (of the action rows, or of every row with ``path = "all_future"``); with ``path = "action_visual"``
+    also ``current(l)`` -> log(eta_l + eps) (B,) on the action -> current-frame logits."""
+
+    future: FutureBias
+    path: str = "action_future"  # one of PATHS
+    current: Callable[[int], Tensor] | None = None
+
+    def __post_init__(self) -> None:
+        if self.path not in PATHS:
+            raise ValueError(f"Modulation.path must be one of {PATHS}, got {self.path!r}")
+        if (self.path == "action_visual") != (self.current is not None):
+            raise ValueError(
+                f"Modulation.current is needed with path 'action_visual' and only then, got path {self.path!r} "
+                f"and current {'set' if self.current is not None else 'None'}"
+            )
+
+
+def future_bias_mask(
+    allowed: Tensor,
+    log_beta: Tensor,
+    action_rows: slice,
+    future_cols: slice,
+    path: str = "action_future",
+    current_cols: slice | None = None,
+    log_eta: Tensor | None = None,
+) -> Tensor:
+    """Float attention mask (B, 1, L, L): 0 where ``allowed``, -inf where not, plus ``log_beta`` (B, F) on
+    [action_rows, future_cols] (eq:hpim_logit_modulation), on [:, future_cols] with ``path = "all_future"``,
+    and ``log_eta`` (B,) on [action_rows, current_cols] with ``path = "action_visual"``: the small
+    backbone's ``hpim.modulation_bias``."""
+    return modulation_bias(allowed, log_beta, action_rows, future_cols, current_cols, path, log_eta)
 
 
 class BiasedMoTLayer(MoTLayer):
@@ -131,7 +162,8 @@ class ProWAMMoT(MoT):
     ``forward(..., future_bias=None)`` is LeRobot's ``MoT.forward``. With a callback (given
     explicitly or made active by ``using_future_bias``, which is how LeRobot's own
     ``FastWAM`` training and sampling code reaches it), layer l gets
-    ``future_bias_mask(attention_mask, future_bias(l, h_video[:, future]), ...)``.
+    ``future_bias_mask(attention_mask, future_bias(l, h_video[:, future]), ...)``; a ``Modulation``
+    also names the path and, for ``"action_visual"``, the current-frame bias.
     """
 
     def __init__(self, mixtures: dict[str, nn.Module], mot_checkpoint_mixed_attn: bool = True) -> None:
@@ -139,10 +171,10 @@ class ProWAMMoT(MoT):
         if self.expert_order != ["video", "action"]:
             raise ValueError(f"ProWAMMoT needs the experts in order ['video', 'action'], got {self.expert_order}")
         self.layers = nn.ModuleList(BiasedMoTLayer.from_layer(layer) for layer in self.layers)
-        self._active_bias: FutureBias | None = None
+        self._active_bias: FutureBias | Modulation | None = None
 
     @contextmanager
-    def using_future_bias(self, future_bias: FutureBias | None) -> Iterator[None]:
+    def using_future_bias(self, future_bias: FutureBias | Modulation | None) -> Iterator[None]:
         """Make ``future_bias`` the callback of every ``forward`` inside the block."""
         previous, self._active_bias = self._active_bias, future_bias
         try:
@@ -157,29 +189,34 @@ class ProWAMMoT(MoT):
         freqs_all: dict[str, Any],
         context_all: dict[str, dict | None],
         t_mod_all: dict[str, Tensor],
-        future_bias: FutureBias | None = None,
+        future_bias: FutureBias | Modulation | None = None,
     ) -> dict[str, Tensor]:
         future_bias = future_bias if future_bias is not None else self._active_bias
         if future_bias is None:
             return super().forward(embeds_all, attention_mask, freqs_all, context_all, t_mod_all)
+        mod = future_bias if isinstance(future_bias, Modulation) else Modulation(future_bias)
         video, action = embeds_all["video"], embeds_all["action"]
         n_video, n = video.shape[1], video.shape[1] + action.shape[1]
         if attention_mask.shape != (n, n) or attention_mask.dtype != torch.bool:
             raise ValueError(f"attention_mask must be a boolean ({n}, {n}) mask, got {tuple(attention_mask.shape)}")
         grid = freqs_all["video"]["grid_sizes"][0].tolist()  # [f, h, w] latent patches
         n_current = int(grid[1] * grid[2])  # tokens of the current (first) latent frame
-        action_rows, future_cols = slice(n_video, n), slice(n_current, n_video)
+        action_rows, future_cols, current_cols = slice(n_video, n), slice(n_current, n_video), slice(0, n_current)
         tokens_all = dict(embeds_all)
         for layer_idx, layer in enumerate(self.layers):
             h_future = tokens_all["video"][:, future_cols]  # (B, F, D_video), this layer's input
-            log_beta = future_bias(layer_idx, h_future)  # (B, F)
+            log_beta = mod.future(layer_idx, h_future)  # (B, F)
             if log_beta.shape != h_future.shape[:2]:
                 raise ValueError(
                     f"future_bias({layer_idx}, h) must return {tuple(h_future.shape[:2])}, got {tuple(log_beta.shape)}"
                 )
+            log_eta = mod.current(layer_idx) if mod.current is not None else None  # (B,)
+            float_mask = future_bias_mask(
+                attention_mask, log_beta, action_rows, future_cols, mod.path, current_cols, log_eta
+            )
             tokens_all = layer(
                 mode="joint",
-                float_mask=future_bias_mask(attention_mask, log_beta, action_rows, future_cols),
+                float_mask=float_mask,
                 tokens_all=tokens_all,
                 attention_mask=attention_mask,
                 freqs_all=freqs_all,
@@ -531,7 +568,9 @@ class FastWAMBackbone(FastWAM):
         )
         return inputs
 
-    def losses(self, sample: dict[str, Tensor], future_bias: FutureBias | None = None) -> dict[str, Tensor]:
+    def losses(
+        self, sample: dict[str, Tensor], future_bias: FutureBias | Modulation | None = None
+    ) -> dict[str, Tensor]:
         """Flow-matching losses of one batch through LeRobot's machinery, with the bias applied:
         ``loss_act`` (L_act), ``loss_vid`` (L_vid, future latents only) and their weighted sum ``loss``."""
         inputs = self.build_inputs(sample)
@@ -548,7 +587,7 @@ class FastWAMBackbone(FastWAM):
         return {"loss": loss, "loss_act": loss_act, "loss_vid": loss_vid}
 
     def training_loss(
-        self, sample: dict[str, Tensor], tiled: bool = False, future_bias: FutureBias | None = None
+        self, sample: dict[str, Tensor], tiled: bool = False, future_bias: FutureBias | Modulation | None = None
     ) -> tuple[Tensor, dict[str, float]]:
         """LeRobot's ``(loss, {"loss_video", "loss_action"})`` contract over ``losses``."""
         if tiled:
@@ -574,7 +613,7 @@ class FastWAMBackbone(FastWAM):
         num_video_frames: int,
         progress: Tensor | None = None,
         proprio: Tensor | None = None,
-        future_bias: FutureBias | None = None,
+        future_bias: FutureBias | Modulation | None = None,
         num_inference_steps: int = 10,
         seed: int | None = None,
         sigma_shift: float | None = None,
@@ -743,6 +782,7 @@ __all__ = [
     "FastWAMBackbone",
     "FastWAMBackboneConfig",
     "FutureBias",
+    "Modulation",
     "PooledPixelVAE",
     "ProWAMMoT",
     "WeightsNotFoundError",

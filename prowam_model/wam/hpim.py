@@ -33,6 +33,7 @@ GATES = ("learned", "one", "zero")  # "one" = the d_t = 1 ablation; "zero" = d_t
 RELEVANCES = ("learned", "uniform")  # "uniform" = omega = 1 ablation
 SCHEDULES = ("middle", "uniform")  # "uniform" = eta_l equal to the mean of the middle-emphasised schedule
 PATHS = ("action_future", "action_visual", "all_future")  # where log(beta + eps) is added
+RELEVANCE_WIDTHS = ("hpim", "video")  # the relevance branch at hpim.dim (projected H_v) or at H_v's own width
 
 
 @dataclass
@@ -55,6 +56,12 @@ class HPIMConfig:
     relevance_progress: bool = True  # False drops the progress cross-attention U ("local relevance without progress")
     path: str = "action_future"  # one of PATHS ("modulation path" ablation)
     gate_supervision: bool = True  # False drops L_gate ("no gate supervision")
+    # Implementation forms (not ablations of the paper). True: h^g = q^g + Attn(q^g, G_t), a residual on the
+    # query (not in the paper); False: the paper's h^g = Attn(Q = q^g, K = V = G_t) (eq. hpim_global_gate)
+    gate_residual: bool = True
+    # width of the relevance branch: "hpim" projects H_v to hpim.dim first (not in the paper); "video" is the
+    # paper's H_bar = H_v + Attn(H_v, Z, Z) at the video expert's width (eq. hpim_progress_conditioned_future)
+    relevance_width: str = "hpim"
 
     def __post_init__(self) -> None:
         for name in ("dim", "heads"):
@@ -68,7 +75,10 @@ class HPIMConfig:
             raise ValueError(f"hpim.nu ({self.nu}) and hpim.eps ({self.eps}) must be > 0")
         if self.lambda_gate < 0:
             raise ValueError(f"hpim.lambda_gate must be >= 0, got {self.lambda_gate}")
-        for name, allowed in (("gate", GATES), ("relevance", RELEVANCES), ("schedule", SCHEDULES), ("path", PATHS)):
+        for name, allowed in (
+            ("gate", GATES), ("relevance", RELEVANCES), ("schedule", SCHEDULES), ("path", PATHS),
+            ("relevance_width", RELEVANCE_WIDTHS),
+        ):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"hpim.{name} must be one of {allowed}, got {getattr(self, name)!r}")
 
@@ -117,7 +127,8 @@ class _Attn(nn.Module):
 
 
 class GlobalGate(nn.Module):
-    """d_t = sigmoid(MLP_g(Attn(Q=q^g, K=V=G_t))), G_t = [phi_o(O_t); phi_L(L); Z_t; Delta Z_t]."""
+    """d_t = sigmoid(MLP_g(h^g)), h^g = Attn(Q=q^g, K=V=G_t) (+ q^g with ``gate_residual``),
+    G_t = [phi_o(O_t); phi_L(L); Z_t; Delta Z_t]."""
 
     def __init__(self, cfg: HPIMConfig, obs_dim: int, text_dim: int, progress_dim: int) -> None:
         super().__init__()
@@ -148,17 +159,28 @@ class GlobalGate(nn.Module):
         """Logit of d_t, (B,): obs_tokens (B, S, D_o), text (B, M, D_t) with mask (B, M), z and z_prev (B, P, D_p)."""
         g, pad = self.context(obs_tokens, text_tokens, text_mask, z, z_prev)
         q = self.q_g.expand(g.shape[0], -1, -1)  # (B, 1, d)
-        h_g = q + self.attn(q, g, key_padding_mask=pad)  # (B, 1, d)
+        h_g = self.attn(q, g, key_padding_mask=pad)  # (B, 1, d)
+        if self.cfg.gate_residual:
+            h_g = q + h_g
         return self.mlp_g(h_g)[:, 0, 0]  # (B,)
 
 
 class LocalRelevance(nn.Module):
-    """omega^l = F softmax_f(MLP_omega(R)), R = H_bar + SelfAttn(H_bar), H_bar = H_v + Attn(H_v, Z, Z)."""
+    """omega^l = F softmax_f(MLP_omega(R)), R = H_bar + SelfAttn(H_bar), H_bar = H_v + Attn(H_v, Z, Z).
+
+    ``relevance_width = "hpim"``: H_v is first projected to ``hpim.dim`` (``proj_v``);
+    ``"video"``: the paper's form, everything at H_v's own width (``proj_v`` the identity).
+    """
 
     def __init__(self, cfg: HPIMConfig, video_dim: int, progress_dim: int) -> None:
         super().__init__()
-        d = cfg.dim
-        self.proj_v = nn.Linear(video_dim, d)
+        if cfg.relevance_width == "video" and video_dim % cfg.heads:
+            raise ValueError(
+                f"hpim.relevance_width = 'video' needs the video width ({video_dim}) divisible by hpim.heads "
+                f"({cfg.heads})"
+            )
+        d = cfg.dim if cfg.relevance_width == "hpim" else video_dim
+        self.proj_v = nn.Linear(video_dim, d) if cfg.relevance_width == "hpim" else nn.Identity()
         self.proj_z = nn.Linear(progress_dim, d) if cfg.relevance_progress else None
         self.cross = _Attn(d, cfg.heads) if cfg.relevance_progress else None
         self.self_attn = _Attn(d, cfg.heads)

@@ -283,6 +283,36 @@ class TimeProgress(nn.Module):
         return self.net(torch.cat([torch.sin(args), torch.cos(args)], -1)).reshape(-1, self.tokens, self.dim)
 
 
+def progress_sources(
+    cfg: WAMConfig, obs_dim: int, action_dim: int, text_dim: int, tokens: int, dim: int
+) -> tuple[StatelessProgress | None, TimeProgress | None]:
+    """The stand-in progress module of ``wam.progress_source`` ("stateless" or "time_only"); None for SS-DTPE's."""
+    source = cfg.progress_source if cfg.uses_progress else None
+    return (
+        StatelessProgress(obs_dim, action_dim, text_dim, tokens, dim) if source == "stateless" else None,
+        TimeProgress(tokens, dim) if source == "time_only" else None,
+    )
+
+
+def source_progress(
+    cfg: WAMConfig,
+    stateless: StatelessProgress | None,
+    time_progress: TimeProgress | None,
+    batch: WAMBatch,
+    cur_obs: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """(Z_t, Z_{t-1}) (B, P, D_p) of the configured source: the batch's SS-DTPE tokens, or a stand-in's from
+    the current-frame latent tokens ``cur_obs`` (B, S, C), a_{t-1} and the instruction, or from t."""
+    if stateless is not None:
+        z = stateless(cur_obs, batch.prev_action, batch.text, batch.text_mask)
+        return z, z  # stateless: no history, Delta Z = 0
+    if time_progress is not None:
+        z = time_progress(batch.t_norm)
+        z_prev = time_progress((batch.t_norm - 1.0 / cfg.mean_episode_length).clamp(min=0.0))
+        return z, z_prev
+    return batch.z, batch.z_prev
+
+
 class JointWAM(nn.Module):
     """Joint video-action WAM with HPIM modulation.
 
@@ -347,15 +377,8 @@ class JointWAM(nn.Module):
         self.video_head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, c))
         self.action_head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, action_dim))
         self.hpim = HPIM(cfg.hpim, cfg.layers, d, c, text_dim, progress_dim) if cfg.uses_hpim else None
-        self.stateless = (
-            StatelessProgress(c, action_dim, text_dim, progress_tokens, progress_dim)
-            if cfg.uses_progress and cfg.progress_source == "stateless"
-            else None
-        )
-        self.time_progress = (
-            TimeProgress(progress_tokens, progress_dim)
-            if cfg.uses_progress and cfg.progress_source == "time_only"
-            else None
+        self.stateless, self.time_progress = progress_sources(
+            cfg, c, action_dim, text_dim, progress_tokens, progress_dim
         )
         self.flow = RectifiedFlow(cfg.flow)
 
@@ -370,14 +393,7 @@ class JointWAM(nn.Module):
 
     def progress(self, batch: WAMBatch, cur_latents: Tensor) -> tuple[Tensor, Tensor]:
         """(Z_t, Z_{t-1}) from the configured progress source."""
-        if self.stateless is not None:
-            z = self.stateless(cur_latents, batch.prev_action, batch.text, batch.text_mask)
-            return z, z  # stateless: no history, Delta Z = 0
-        if self.time_progress is not None:
-            z = self.time_progress(batch.t_norm)
-            z_prev = self.time_progress((batch.t_norm - 1.0 / self.cfg.mean_episode_length).clamp(min=0.0))
-            return z, z_prev
-        return batch.z, batch.z_prev
+        return source_progress(self.cfg, self.stateless, self.time_progress, batch, cur_latents)
 
     def layout(self, text_len: int) -> Layout:
         cfg = self.cfg

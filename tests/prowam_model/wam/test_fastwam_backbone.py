@@ -15,6 +15,7 @@ from safetensors.torch import save_file
 from prowam_model.wam.fastwam_backbone import (
     FastWAMBackbone,
     FastWAMBackboneConfig,
+    Modulation,
     PooledPixelVAE,
     WeightsNotFoundError,
     build_fastwam_backbone,
@@ -251,3 +252,74 @@ def test_with_hpim_bias() -> None:
     for name, module in (("relevance", hpim.relevance[1]), ("gate", hpim.gate_net)):
         grads = [q.grad for q in module.parameters() if q.grad is not None]
         assert grads and sum(float(g.abs().sum()) for g in grads) > 0, name
+
+
+def _mot_with_mask(model: FastWAMBackbone, mask: torch.Tensor, kwargs: dict) -> dict[str, torch.Tensor]:
+    """LeRobot's own MoT (boolean mask, no bias) on ``model``'s weights."""
+    return MoT.forward(model.mot, attention_mask=mask, **kwargs)
+
+
+def test_all_future_path_biases_the_future_rows_too() -> None:
+    model = tiny_fastwam_backbone(num_layers=3)
+    kwargs, nv, na, tpf = mot_inputs(model)
+    joint, action_only = masks(model, nv, na, tpf)
+    bias = 2.0 * torch.randn(B, nv - tpf, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        base = model.mot(attention_mask=joint, future_bias=zeros_bias, **kwargs)
+        biased = model.mot(attention_mask=joint, future_bias=Modulation(lambda _l, _h: bias, "all_future"), **kwargs)
+        closed = model.mot(
+            attention_mask=joint, future_bias=Modulation(lambda _l, h: h.new_full(h.shape[:2], -1e9), "all_future"),
+            **kwargs,
+        )  # fmt: skip
+        # reference: neither the action rows nor the future video rows may see the future keys
+        no_future = action_only.clone()
+        no_future[tpf:nv, tpf:nv] = False
+        reference = _mot_with_mask(model, no_future, kwargs)
+    assert (biased["video"][:, tpf:] - base["video"][:, tpf:]).abs().max() > 1e-3  # unlike action_future
+    assert torch.allclose(biased["video"][:, :tpf], base["video"][:, :tpf], atol=1e-6)  # current rows: masked
+    for key in ("video", "action"):
+        assert (closed[key] - reference[key]).abs().max() < 1e-5, key
+
+
+def test_action_visual_path_scales_the_current_frame_keys() -> None:
+    model = tiny_fastwam_backbone(num_layers=3)
+    kwargs, nv, na, tpf = mot_inputs(model)
+    joint, action_only = masks(model, nv, na, tpf)
+    bias = 2.0 * torch.randn(B, nv - tpf, generator=torch.Generator().manual_seed(1))
+    seen: list[int] = []
+
+    def zero_eta(layer: int) -> torch.Tensor:
+        seen.append(layer)
+        return torch.zeros(B)
+
+    with torch.no_grad():
+        future_only = model.mot(attention_mask=joint, future_bias=lambda _l, _h: bias, **kwargs)
+        zero = model.mot(attention_mask=joint, future_bias=Modulation(lambda _l, _h: bias, "action_visual", zero_eta),
+                         **kwargs)  # fmt: skip
+        closed = model.mot(
+            attention_mask=joint,
+            future_bias=Modulation(lambda _l, h: h.new_full(h.shape[:2], -1e9), "action_visual",
+                                   lambda _l: torch.full((B,), -1e9)),
+            **kwargs,
+        )  # fmt: skip
+        actions_only = action_only.clone()
+        actions_only[nv:, :tpf] = False  # the action rows see the actions alone
+        reference = _mot_with_mask(model, actions_only, kwargs)
+    assert seen == [0, 1, 2]
+    for key in ("video", "action"):  # log(eta) = 0 on the current keys: the action_future path exactly
+        assert torch.allclose(zero[key], future_only[key], atol=1e-6), key
+    assert (closed["action"] - reference["action"]).abs().max() < 1e-5
+    assert torch.allclose(closed["video"], future_only["video"], atol=1e-6)  # the video rows are untouched
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"path": "everything"}, r"Modulation.path must be one of .*'everything'"),
+        ({"path": "action_visual"}, r"needed with path 'action_visual' and only then.*current None"),
+        ({"path": "all_future", "current": lambda _l: torch.zeros(B)}, r"path 'all_future' and current set"),
+    ],
+)
+def test_modulation_rejects_bad_paths(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        Modulation(zeros_bias, **kwargs)

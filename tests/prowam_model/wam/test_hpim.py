@@ -39,6 +39,41 @@ def test_omega_averages_to_one_over_future_latents() -> None:
     assert (omega > 0).all() and omega.std() > 1e-3  # not trivially uniform
 
 
+@pytest.mark.parametrize("residual", [False, True])
+def test_global_gate_is_the_papers_attention_without_the_query_residual(residual: bool) -> None:
+    """eq. hpim_global_gate: d_t = sigmoid(MLP_g(Attn(Q = q^g, K = V = G_t))); gate_residual adds q^g."""
+    torch.manual_seed(0)
+    gate = _hpim(gate_residual=residual).gate_net
+    torch.nn.init.normal_(gate.q_g, std=1.0)  # a query far from zero, so the residual shows
+    obs, text, z, z_prev = torch.randn(3, 4, 6), torch.randn(3, 5, 10), torch.randn(3, 2, 12), torch.randn(3, 2, 12)
+    mask = torch.tensor([[True] * 5, [True] * 3 + [False] * 2, [True] * 4 + [False]])
+    g, pad = gate.context(obs, text, mask, z, z_prev)  # G_t (B, S + M + 2P, d)
+    q = gate.q_g.expand(3, -1, -1)
+    attn = gate.attn(q, g, key_padding_mask=pad)  # (B, 1, d)
+    expected = gate.mlp_g(q + attn if residual else attn)[:, 0, 0]
+    torch.testing.assert_close(gate(obs, text, mask, z, z_prev), expected)
+    other = gate.mlp_g(attn if residual else q + attn)[:, 0, 0]
+    assert (gate(obs, text, mask, z, z_prev) - other).abs().max() > 1e-3  # the two forms differ
+
+
+def test_relevance_at_the_video_width_is_the_papers_h_bar() -> None:
+    """eq. hpim_progress_conditioned_future: H_bar = H_v + Attn(H_v, Z, Z), R = H_bar + SelfAttn(H_bar) at H_v's
+    own width with relevance_width = "video"; "hpim" projects H_v to hpim.dim first."""
+    torch.manual_seed(0)
+    video = LocalRelevance(HPIMConfig(dim=16, heads=2, relevance_width="video"), video_dim=24, progress_dim=12)
+    hpim = LocalRelevance(HPIMConfig(dim=16, heads=2), video_dim=24, progress_dim=12)
+    assert isinstance(video.proj_v, torch.nn.Identity) and video.proj_z.out_features == 24
+    assert hpim.proj_v.out_features == 16 and hpim.proj_z.out_features == 16
+    h_v, z = torch.randn(3, 10, 24) * 3.0, torch.randn(3, 8, 12)
+    h_bar = h_v + video.cross(h_v, video.proj_z(z))  # (B, F, D_v)
+    r = h_bar + video.self_attn(h_bar, h_bar)
+    expected = 10 * video.mlp(r)[..., 0].softmax(dim=-1)  # F softmax_f(MLP_omega(R))
+    torch.testing.assert_close(video(h_v, z), expected)
+    assert torch.allclose(video(h_v, z).mean(-1), torch.ones(3), atol=1e-6)
+    with pytest.raises(ValueError, match=r"video width \(25\) divisible by hpim.heads \(2\)"):
+        LocalRelevance(HPIMConfig(dim=16, heads=2, relevance_width="video"), video_dim=25, progress_dim=12)
+
+
 def _hpim(**overrides: object) -> HPIM:
     cfg = dataclasses.replace(HPIMConfig(dim=16, heads=2), **overrides)
     return HPIM(cfg, num_layers=5, video_dim=24, obs_dim=6, text_dim=10, progress_dim=12)
@@ -137,7 +172,7 @@ def test_every_variant_and_ablation_switch_trains_and_samples() -> None:
     cases += [("prowam", {k: v}) for k, v in [
         ("gate", "one"), ("gate", "zero"), ("relevance", "uniform"), ("schedule", "uniform"), ("use_delta_z", False),
         ("gate_progress", False), ("relevance_progress", False), ("path", "action_visual"), ("path", "all_future"),
-        ("gate_supervision", False),
+        ("gate_supervision", False), ("gate_residual", False), ("relevance_width", "video"),
     ]]  # fmt: skip
     for variant, switch in cases:
         model = random_wam(variant, **switch)
@@ -160,3 +195,5 @@ def test_hpim_config_rejects_conflicting_values_naming_both() -> None:
         HPIMConfig(dim=30, heads=4)
     with pytest.raises(ValueError, match="hpim.path must be one of"):
         HPIMConfig(path="everywhere")
+    with pytest.raises(ValueError, match="hpim.relevance_width must be one of"):
+        HPIMConfig(relevance_width="mot")
