@@ -7,17 +7,22 @@ batch), then rolls out in ``prowam/PickPlace-v0`` on the same seeded scenes (``-
 scenes is a training scene), through the same evaluator (``prowam_env.rollout``; LeRobot
 checkpoints run their saved pre/post-processors as ``lerobot-eval`` does). Rows:
 
-- ``prowam``, ``no_hpim``, ``action_only``: ``prowam train --stage wam`` with ``--wam-config``
+- ``prowam``, ``no_hpim``, ``action_only``, ``joint``: ``prowam train --stage wam`` with ``--wam-config``
   and the variant switched;
+- the ablation rows of the paper's tables (``ABLATION_ROWS``; ``--rows ablations`` takes them all):
+  the ``prowam`` row with one switch changed; the SS-DTPE rows (objectives, aggregator) first train
+  their own stage-1 run in ``OUT/<row>/progress`` from ``--progress``'s config with the switch
+  changed and its held-out episodes;
 - ``act``, ``diffusion``: ``lerobot-train --policy.type=act|diffusion`` with
   ``pretrained_backbone_weights=null`` (nothing is downloaded) and the size flags of ``LEROBOT_ROWS``
   (reduced only through the policies' own flags, for the CPU; printed in the table).
 
 Each row keeps its results in ``OUT/<row>/``: the run, ``train_time.json`` (wall time of every
-training segment), ``closed_loop.json`` and ``loss.csv``. A rerun skips finished rows, resumes a
-row's training from its last checkpoint and evaluates rows whose training finished, so the table
-survives interruptions. Prints one table (also ``OUT/table.md`` and ``OUT/table.json``) and draws
-the loss curves (``OUT/loss_curves.png``)::
+training segment), ``closed_loop.json``, ``loss.csv`` and, for the ProWAM rows, ``offline.json``
+(``prowam eval``'s metrics on the held-out episodes: action-chunk L1 by horizon, gate AUROC). A
+rerun skips finished rows, resumes a row's training from its last checkpoint and evaluates rows
+whose training finished, so the table survives interruptions. Prints one table (also
+``OUT/table.md`` and ``OUT/table.json``) and draws the loss curves (``OUT/loss_curves.png``)::
 
     .venv/bin/python scripts/closed_loop_table.py runs/dev/dataset --progress runs/dev/progress \\
         --out runs/dev/table --episodes 50
@@ -37,7 +42,70 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-WAM_ROWS = ("prowam", "no_hpim", "action_only")
+
+
+@dataclasses.dataclass(frozen=True)
+class WAMRow:
+    """A ProWAM row: its variant and the switches it changes in the WAM, HPIM and stage-1 configs."""
+
+    variant: str = "prowam"
+    model: dict[str, Any] = dataclasses.field(default_factory=dict)  # WAMConfig fields
+    hpim: dict[str, Any] = dataclasses.field(default_factory=dict)  # HPIMConfig fields
+    progress: dict[str, Any] = dataclasses.field(default_factory=dict)  # SSDTPEConfig fields: its own stage 1
+    paper: str = ""  # the paper's table and row
+
+    def flags(self) -> str:
+        parts = [f"variant={self.variant}"] if self.variant != "prowam" else []
+        for prefix, table in (("", self.model), ("hpim.", self.hpim), ("ss_dtpe.", self.progress)):
+            parts += [
+                f"{prefix}{k}={json.dumps(v) if isinstance(v, str) else str(v).lower()}" for k, v in table.items()
+            ]
+        return " ".join(parts)
+
+
+WAM_ROWS: dict[str, WAMRow] = {
+    "prowam": WAMRow(paper="the full model"),
+    "no_hpim": WAMRow("no_hpim", paper="tab:component_ablation, SS-DTPE only"),
+    "action_only": WAMRow("action_only", paper="the action-only WAM of the diagnostics"),
+    "joint": WAMRow("joint", paper="tab:component_ablation, neither SS-DTPE nor HPIM"),
+}
+# One switch each; the rest is the prowam row (the paper's table and row name in `paper`).
+ABLATION_ROWS: dict[str, WAMRow] = {
+    "hpim_only": WAMRow(model={"progress_source": "stateless"}, paper="tab:component_ablation, HPIM only"),
+    "time_only": WAMRow(model={"progress_source": "time_only"}, paper="tab:progress_source_analysis, Time-Only"),
+    "no_inter": WAMRow(hpim={"gate": "one"}, paper="tab:hpim_ablation, w/o Inter. (d_t = 1)"),
+    "no_intra": WAMRow(hpim={"relevance": "uniform"}, paper="tab:hpim_ablation, w/o Intra. (omega = 1)"),
+    "uniform_schedule": WAMRow(hpim={"schedule": "uniform"}, paper="tab:hpim_ablation, uniform schedule"),
+    "no_progress_dynamics": WAMRow(
+        hpim={"use_delta_z": False}, paper="tab:hpim_progress_condition_ablation, w/o Progress Dynamics"
+    ),
+    "gate_no_progress": WAMRow(
+        hpim={"gate_progress": False}, paper="tab:hpim_progress_condition_ablation, Global Gate w/o Progress"
+    ),
+    "relevance_no_progress": WAMRow(
+        hpim={"relevance_progress": False}, paper="tab:hpim_progress_condition_ablation, Local Relevance w/o Progress"
+    ),
+    "path_all_future": WAMRow(hpim={"path": "all_future"}, paper="tab:modulation_path_ablation, All-to-Future"),
+    "path_action_visual": WAMRow(
+        hpim={"path": "action_visual"}, paper="tab:modulation_path_ablation, Action-to-Visual"
+    ),
+    "no_gate_supervision": WAMRow(
+        hpim={"gate_supervision": False}, paper="tab:gate_supervision_analysis, w/o Gate Supervision"
+    ),
+    "objectives_off": WAMRow(
+        progress={"use_sem": False, "use_ord": False, "use_temp": False},
+        paper="tab:ss_dtpe_objective_ablation, no objective (a seeded random encoder)",
+    ),
+    "temp_only": WAMRow(progress={"use_sem": False, "use_ord": False}, paper="tab:ss_dtpe_objective_ablation, Temp."),
+    "sem_only": WAMRow(progress={"use_ord": False, "use_temp": False}, paper="tab:ss_dtpe_objective_ablation, i)"),
+    "sem_ord": WAMRow(progress={"use_temp": False}, paper="tab:ss_dtpe_objective_ablation, i) + ii)"),
+    "aggregator_none": WAMRow(progress={"aggregator": "none"}, paper="tab:ss_dtpe_ablation, w/o Aggregator"),
+    "aggregator_lstm": WAMRow(progress={"aggregator": "lstm"}, paper="tab:ss_dtpe_ablation, LSTM"),
+    "aggregator_transformer": WAMRow(progress={"aggregator": "transformer"}, paper="tab:ss_dtpe_ablation, Transformer"),
+    # not in the paper: the earlier routing here, progress tokens in the context as well as through HPIM
+    "hpim_context": WAMRow(model={"progress_routing": "hpim+context"}, paper="(not in the paper)"),
+}
+ALL_WAM_ROWS = {**WAM_ROWS, **ABLATION_ROWS}
 # Stock LeRobot policies: their own flags only; sizes reduced for a 2-core CPU where named here.
 LEROBOT_ROWS: dict[str, list[str]] = {
     "act": [
@@ -68,7 +136,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("dataset", type=Path, help="a labeled dataset (label-gates, label-prefix)")
     p.add_argument("--progress", type=Path, required=True, help="the stage-1 run: frozen SS-DTPE and the split")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--rows", default=",".join((*WAM_ROWS, *LEROBOT_ROWS)))
+    p.add_argument(
+        "--rows",
+        default="prowam,no_hpim,action_only,act,diffusion",
+        help=f"comma-separated, from {[*ALL_WAM_ROWS, *LEROBOT_ROWS]}; 'ablations' = every ablation row",
+    )
+    p.add_argument("--offline-stride", type=int, default=1, help="ProWAM rows: frame stride of the offline metrics")
     p.add_argument("--wam-config", type=Path, default=REPO / "configs" / "wam_cpu.toml")
     p.add_argument("--samples", type=int, help="training samples per row (steps x batch); default the WAM config's")
     p.add_argument("--lerobot-batch-size", type=int, default=32, help="batch of the LeRobot rows")
@@ -96,13 +169,41 @@ def _timed(out: Path, fn: Any, *args: Any, **kwargs: Any) -> Any:
     return result
 
 
+def train_progress_row(args: argparse.Namespace, row: str, spec: WAMRow, out: Path) -> Path:
+    """The row's own stage-1 run: ``--progress``'s config with ``spec.progress`` changed, its held-out episodes."""
+    from prowam_data.tomlconfig import from_table
+    from prowam_model.checkpoint import last_checkpoint
+    from prowam_model.progress.ss_dtpe import SSDTPEConfig
+    from prowam_model.progress.train import TrainConfig, train_progress
+
+    base = json.loads((args.progress / "config.json").read_text())
+    model_cfg = SSDTPEConfig.from_dict({**base["model"], **spec.progress})
+    train_cfg = from_table(TrainConfig, {**base["train"], "val_episodes": base["val_episodes"]})
+    run = out / "progress"
+    ckpt = last_checkpoint(run) if run.exists() else None
+    if ckpt is None or int(ckpt.name) < train_cfg.steps:
+        print(f"[{row}] stage 1 with {spec.progress}, {train_cfg.steps} steps", flush=True)
+        _timed(out, train_progress, args.dataset, run, model_cfg, train_cfg, resume=ckpt is not None, progress=True)
+    return run
+
+
+def wam_configs(path: Path, spec: WAMRow, steps: int, batch: int, seed: int) -> tuple[Any, Any]:
+    """(WAMConfig, WAMTrainConfig) of a row: the ``--wam-config`` file with the row's switches and budget."""
+    from prowam_model.wam.train import load_wam_config
+
+    model_cfg, train_cfg = load_wam_config(path)
+    train_cfg = dataclasses.replace(train_cfg, steps=steps, batch_size=batch, seed=seed)
+    hpim = dataclasses.replace(model_cfg.hpim, **spec.hpim)
+    return dataclasses.replace(model_cfg, variant=spec.variant, hpim=hpim, **spec.model), train_cfg
+
+
 def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, out: Path) -> Path:
     from prowam_model.checkpoint import last_checkpoint
-    from prowam_model.wam.train import load_wam_config, train_wam
+    from prowam_model.wam.train import train_wam
 
-    model_cfg, train_cfg = load_wam_config(args.wam_config)
-    train_cfg = dataclasses.replace(train_cfg, steps=steps, batch_size=batch, seed=args.train_seed)
-    model_cfg = dataclasses.replace(model_cfg, variant=row)
+    spec = ALL_WAM_ROWS[row]
+    progress = train_progress_row(args, row, spec, out) if spec.progress else args.progress
+    model_cfg, train_cfg = wam_configs(args.wam_config, spec, steps, batch, args.train_seed)
     run = out / "run"
     ckpt = last_checkpoint(run) if run.exists() else None
     if ckpt is None or int(ckpt.name) < steps:
@@ -115,7 +216,7 @@ def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, ou
                     shutil.rmtree(path) if path.is_dir() else path.unlink()
             resume = (run / "autoencoder").is_dir()  # start from step 0 with that autoencoder
         print(f"[{row}] training {steps} steps x {batch}" + (f", resuming at {ckpt.name}" if ckpt else ""), flush=True)
-        _timed(out, train_wam, args.dataset, run, args.progress, model_cfg, train_cfg, resume=resume, progress=True)
+        _timed(out, train_wam, args.dataset, run, progress, model_cfg, train_cfg, resume=resume, progress=True)
     rows = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     by_step = {r["step"]: r["total"] for r in rows}  # a resumed run logs some steps twice: keep the last
     (out / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in sorted(by_step.items())))
@@ -180,6 +281,22 @@ def write_lerobot_loss(out: Path) -> None:
     (out / "loss.csv").write_text("step,loss\n" + "".join(f"{s},{v}\n" for s, v in sorted(by_step.items())))
 
 
+def offline_row(args: argparse.Namespace, run: Path, out: Path) -> dict[str, Any]:
+    """``prowam eval RUN DS``'s metrics of a ProWAM row on its held-out episodes, kept in OUT/<row>/offline.json."""
+    path = out / "offline.json"
+    if not path.is_file():
+        from prowam_model.wam.eval import evaluate_wam
+
+        m = evaluate_wam(run, args.dataset, out=out / "offline", stride=args.offline_stride, seed=args.seed)
+        learned = json.loads((run / "config.json").read_text())["model"]["hpim"]["gate"] == "learned"
+        # a fixed d_t (no HPIM, or gate "one" / "zero") has no AUROC worth reporting
+        gate = m["gate"].get("auroc") if learned and m["gate"].get("available", True) else None
+        action = m["action"]
+        keep = {"action_l1": action["l1"], "action_l1_by_step": action["l1_by_step"], "gate_auroc": gate}
+        _write_json(path, {**keep, "episodes": m["episodes"], "frame_stride": args.offline_stride})
+    return json.loads(path.read_text())
+
+
 def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> dict[str, Any]:
     path = out / "closed_loop.json"
     if path.is_file():
@@ -189,7 +306,7 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> 
     import prowam_env  # noqa: F401 (registers prowam/PickPlace-v0)
     from prowam_env.rollout import rollout
 
-    if row in WAM_ROWS:
+    if row in ALL_WAM_ROWS:
         from prowam_model.wam.policy import ProWAMPolicy
 
         policy: Any = ProWAMPolicy.from_run(model, n_action_steps=args.n_action_steps, seed=args.seed)
@@ -212,17 +329,25 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> 
 
 def table(rows: list[dict[str, Any]]) -> str:
     head = (
-        "| row | size flags | samples (steps x batch) | success [95% Wilson] | S_1 | S_2 | S_3 "
-        "| mean length | train wall | trainable params |"
+        "| row | flags | samples (steps x batch) | success [95% Wilson] | S_1 | S_2 | S_3 "
+        "| mean length | train wall | trainable params | held-out L1 (step 1 / last) | gate AUROC |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lo, hi = r["success_ci95"]
         s = r["stage_completion"]
+        off = r.get("offline")
+        l1 = (
+            f"{off['action_l1']:.4f} ({off['action_l1_by_step'][0]:.4f} / {off['action_l1_by_step'][-1]:.4f})"
+            if off
+            else "-"
+        )
+        auroc = f"{off['gate_auroc']:.3f}" if off and off.get("gate_auroc") is not None else "-"
         lines.append(
             f"| {r['row']} | {r['flags'] or '-'} | {r['steps'] * r['batch']} ({r['steps']} x {r['batch']}) | "
             f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {s['S_1']:.2f} | {s['S_2']:.2f} | {s['S_3']:.2f} | "
-            f"{r['mean_steps']:.1f} | {r['train_wall_s'] / 60:.0f} min | {r['trainable_parameters'] / 1e6:.2f} M |"
+            f"{r['mean_steps']:.1f} | {r['train_wall_s'] / 60:.0f} min | {r['trainable_parameters'] / 1e6:.2f} M | "
+            f"{l1} | {auroc} |"
         )
     return "\n".join(lines)
 
@@ -250,14 +375,21 @@ def plot_losses(out: Path, names: list[str]) -> None:
     plt.close(fig)
 
 
+def expand_rows(rows: str) -> list[str]:
+    """``--rows``: comma-separated names, ``ablations`` standing for every ablation row, each name once."""
+    names = [n for r in rows.split(",") if r for n in (ABLATION_ROWS if r == "ablations" else [r])]
+    return list(dict.fromkeys(names))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from prowam_model.wam.train import load_wam_config
 
-    names = [r for r in args.rows.split(",") if r]
-    unknown = [r for r in names if r not in WAM_ROWS and r not in LEROBOT_ROWS]
+    names = expand_rows(args.rows)
+    unknown = [r for r in names if r not in ALL_WAM_ROWS and r not in LEROBOT_ROWS]
     if unknown:
-        print(f"closed_loop_table: unknown rows {unknown}; known: {[*WAM_ROWS, *LEROBOT_ROWS]}", file=sys.stderr)
+        known = [*ALL_WAM_ROWS, *LEROBOT_ROWS, "ablations"]
+        print(f"closed_loop_table: unknown rows {unknown}; known: {known}", file=sys.stderr)
         return 2
     split = json.loads((args.progress / "split.json").read_text())
     train_ids = [int(i) for i in split["train"]]
@@ -268,11 +400,13 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         out = args.out / name
         out.mkdir(exist_ok=True)
-        batch = wam_train.batch_size if name in WAM_ROWS else args.lerobot_batch_size
+        batch = wam_train.batch_size if name in ALL_WAM_ROWS else args.lerobot_batch_size
         steps = math.ceil(samples / batch)
-        if name in WAM_ROWS:
+        offline = None
+        if name in ALL_WAM_ROWS:
             model = train_wam_row(args, name, steps, batch, out)
-            flags = ""
+            flags = ALL_WAM_ROWS[name].flags()
+            offline = offline_row(args, model, out)
         else:
             model = train_lerobot_row(args, name, steps, batch, train_ids, out)
             flags = " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
@@ -280,7 +414,10 @@ def main(argv: list[str] | None = None) -> int:
         wall = (
             json.loads((out / "train_time.json").read_text())["total_s"] if (out / "train_time.json").is_file() else 0.0
         )
-        results.append({"row": name, "flags": flags, "steps": steps, "batch": batch, "train_wall_s": wall, **result})
+        results.append(
+            {"row": name, "flags": flags, "steps": steps, "batch": batch, "train_wall_s": wall, "offline": offline,
+             **result}
+        )  # fmt: skip
         print(f"[{name}] success {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
     text = table(results)
     (args.out / "table.md").write_text(text + "\n")

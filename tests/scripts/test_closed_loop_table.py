@@ -70,3 +70,54 @@ def test_a_row_trains_evaluates_and_a_rerun_skips_it(
     assert image_swap_probe.main([str(out / "prowam" / "run"), str(root), "--frame", "2", "--pairs", "2"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3 and "A with B's image" in lines[0] and lines[-1].startswith("mean shift")
+
+
+def test_ss_dtpe_rows_train_their_own_stage_1_on_the_same_split(
+    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, progress = tiny_stage1(sample_dataset, tmp_path / "base")
+    config = tmp_path / "wam.toml"
+    config.write_text(WAM_TOML)
+    out = tmp_path / "table"
+    args = [str(root), "--progress", str(progress), "--out", str(out), "--rows", "sem_only", "--wam-config",
+            str(config), "--episodes", "1", "--seed", "1000", "--offline-stride", "8"]  # fmt: skip
+    assert closed_loop_table.main(args) == 0
+    assert "| sem_only | ss_dtpe.use_ord=false ss_dtpe.use_temp=false |" in capsys.readouterr().out
+    base = json.loads((progress / "config.json").read_text())
+    own = json.loads((out / "sem_only" / "progress" / "config.json").read_text())
+    assert own["model"]["use_sem"] and not own["model"]["use_ord"] and not own["model"]["use_temp"]
+    assert own["val_episodes"] == base["val_episodes"] and own["train_episodes"] == base["train_episodes"]
+    switched = ("use_ord", "use_temp")
+    assert {k: v for k, v in own["model"].items() if k not in switched} == {
+        k: v for k, v in base["model"].items() if k not in switched
+    }
+    assert {k: v for k, v in own["train"].items() if k != "val_episodes"} == {
+        k: v for k, v in base["train"].items() if k != "val_episodes"
+    }
+    run_cfg = json.loads((out / "sem_only" / "run" / "config.json").read_text())
+    assert Path(run_cfg["progress_run"]).resolve() == (out / "sem_only" / "progress").resolve()
+    row = json.loads((out / "table.json").read_text())[0]
+    offline = json.loads((out / "sem_only" / "offline.json").read_text())
+    assert offline == row["offline"] and offline["episodes"] == base["val_episodes"]
+    assert len(offline["action_l1_by_step"]) == 4 and offline["action_l1"] > 0 and offline["gate_auroc"] is not None
+
+
+def test_an_ablation_row_changes_its_switch_and_nothing_else() -> None:
+    base_model, base_train = closed_loop_table.wam_configs(
+        REPO / "configs" / "wam_anchors.toml", closed_loop_table.WAM_ROWS["prowam"], 3000, 32, 0
+    )
+    for name, spec in closed_loop_table.ABLATION_ROWS.items():
+        model, train = closed_loop_table.wam_configs(REPO / "configs" / "wam_anchors.toml", spec, 3000, 32, 0)
+        assert train == base_train, name
+        changed = {k for k, v in model.to_dict().items() if v != base_model.to_dict()[k]}
+        changed_hpim = {k for k, v in model.hpim.to_dict().items() if v != base_model.hpim.to_dict()[k]}
+        assert changed - {"hpim"} == set(spec.model) and changed_hpim == set(spec.hpim), name
+        if not spec.model and not spec.hpim:
+            assert spec.progress and model == base_model, name  # an SS-DTPE row: only its stage 1 differs
+
+
+def test_rows_expand_ablations_once_each() -> None:
+    names = closed_loop_table.expand_rows("prowam,ablations,no_inter,act")
+    assert names[0] == "prowam" and names[-1] == "act"
+    assert names[1:-1] == list(closed_loop_table.ABLATION_ROWS) and len(set(names)) == len(names)
+    assert set(closed_loop_table.ABLATION_ROWS).isdisjoint(closed_loop_table.WAM_ROWS)
