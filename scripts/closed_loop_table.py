@@ -141,7 +141,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="prowam,no_hpim,action_only,act,diffusion",
         help=f"comma-separated, from {[*ALL_WAM_ROWS, *LEROBOT_ROWS]}; 'ablations' = every ablation row",
     )
-    p.add_argument("--offline-stride", type=int, default=1, help="ProWAM rows: frame stride of the offline metrics")
+    p.add_argument("--offline-stride", type=int, default=8, help="ProWAM rows: frame stride of the offline metrics")
     p.add_argument("--wam-config", type=Path, default=REPO / "configs" / "wam_cpu.toml")
     p.add_argument("--samples", type=int, help="training samples per row (steps x batch); default the WAM config's")
     p.add_argument("--lerobot-batch-size", type=int, default=32, help="batch of the LeRobot rows")
