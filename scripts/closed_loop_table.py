@@ -115,6 +115,17 @@ LEROBOT_ROWS: dict[str, list[str]] = {
         "--policy.chunk_size=16",
         "--policy.n_action_steps=8",
     ],
+    # ACT with its optimizer flags at the ProWAM rows' peak lr (its default 1e-5 leaves its loss falling at
+    # 3000 x 32 here): what ACT reaches at this budget when its own lr does not hold it back
+    "act_lr1e-4": [
+        "--policy.type=act",
+        "--policy.dim_model=256",
+        "--policy.dim_feedforward=1024",
+        "--policy.chunk_size=16",
+        "--policy.n_action_steps=8",
+        "--policy.optimizer_lr=1e-4",
+        "--policy.optimizer_lr_backbone=1e-4",
+    ],
     "diffusion": [
         "--policy.type=diffusion",
         "--policy.down_dims=[128,256,512]",
