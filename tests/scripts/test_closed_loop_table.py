@@ -39,15 +39,21 @@ log_every = 1
 """
 
 
-def test_a_row_trains_evaluates_and_a_rerun_skips_it(
-    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def table_args(sample_dataset: Path, tmp_path: Path, rows: str, *extra: str) -> tuple[Path, Path, Path, list[str]]:
+    """(dataset, stage-1 run, table folder, the script's arguments) for ``rows`` on a tiny stage 1 and WAM_TOML."""
     root, progress = tiny_stage1(sample_dataset, tmp_path / "base")
     config = tmp_path / "wam.toml"
     config.write_text(WAM_TOML)
     out = tmp_path / "table"
-    args = [str(root), "--progress", str(progress), "--out", str(out), "--rows", "prowam", "--wam-config",
-            str(config), "--episodes", "2", "--seed", "1000"]  # fmt: skip
+    args = [str(root), "--progress", str(progress), "--out", str(out), "--rows", rows, "--wam-config", str(config),
+            "--seed", "1000", *extra]  # fmt: skip
+    return root, progress, out, args
+
+
+def test_a_row_trains_evaluates_and_a_rerun_skips_it(
+    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root, progress, out, args = table_args(sample_dataset, tmp_path, "prowam", "--episodes", "2")
     assert closed_loop_table.main(args) == 0
     printed = capsys.readouterr().out
     assert "| prowam |" in printed and "16 (4 x 4)" in printed
@@ -75,12 +81,9 @@ def test_a_row_trains_evaluates_and_a_rerun_skips_it(
 def test_ss_dtpe_rows_train_their_own_stage_1_on_the_same_split(
     sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    root, progress = tiny_stage1(sample_dataset, tmp_path / "base")
-    config = tmp_path / "wam.toml"
-    config.write_text(WAM_TOML)
-    out = tmp_path / "table"
-    args = [str(root), "--progress", str(progress), "--out", str(out), "--rows", "sem_only", "--wam-config",
-            str(config), "--episodes", "1", "--seed", "1000", "--offline-stride", "8"]  # fmt: skip
+    _, progress, out, args = table_args(
+        sample_dataset, tmp_path, "sem_only", "--episodes", "1", "--offline-stride", "8"
+    )
     assert closed_loop_table.main(args) == 0
     assert "| sem_only | ss_dtpe.use_ord=false ss_dtpe.use_temp=false |" in capsys.readouterr().out
     base = json.loads((progress / "config.json").read_text())
