@@ -360,6 +360,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{r['mean_steps']:.1f} | {r['train_wall_s'] / 60:.0f} min | {r['trainable_parameters'] / 1e6:.2f} M | "
             f"{l1} | {auroc} |"
         )
+    lines += ["", *(f"- {r['row']}: {r['paper']}" for r in rows)]  # where each row stands in the paper
     return "\n".join(lines)
 
 
@@ -427,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         results.append(
             {"row": name, "flags": flags, "steps": steps, "batch": batch, "train_wall_s": wall, "offline": offline,
-             **result}
+             "paper": ALL_WAM_ROWS[name].paper if name in ALL_WAM_ROWS else "stock LeRobot", **result}
         )  # fmt: skip
         print(f"[{name}] success {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
     text = table(results)

@@ -85,7 +85,9 @@ def test_ss_dtpe_rows_train_their_own_stage_1_on_the_same_split(
         sample_dataset, tmp_path, "sem_only", "--episodes", "1", "--offline-stride", "8"
     )
     assert closed_loop_table.main(args) == 0
-    assert "| sem_only | ss_dtpe.use_ord=false ss_dtpe.use_temp=false |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| sem_only | ss_dtpe.use_ord=false ss_dtpe.use_temp=false |" in printed
+    assert "- sem_only: tab:ss_dtpe_objective_ablation, i)" in printed  # the paper's table and row
     base = json.loads((progress / "config.json").read_text())
     own = json.loads((out / "sem_only" / "progress" / "config.json").read_text())
     assert own["model"]["use_sem"] and not own["model"]["use_ord"] and not own["model"]["use_temp"]
@@ -100,6 +102,7 @@ def test_ss_dtpe_rows_train_their_own_stage_1_on_the_same_split(
     run_cfg = json.loads((out / "sem_only" / "run" / "config.json").read_text())
     assert Path(run_cfg["progress_run"]).resolve() == (out / "sem_only" / "progress").resolve()
     row = json.loads((out / "table.json").read_text())[0]
+    assert row["paper"] == closed_loop_table.ABLATION_ROWS["sem_only"].paper
     offline = json.loads((out / "sem_only" / "offline.json").read_text())
     assert offline == row["offline"] and offline["episodes"] == base["val_episodes"]
     assert len(offline["action_l1_by_step"]) == 4 and offline["action_l1"] > 0 and offline["gate_auroc"] is not None
