@@ -7,7 +7,12 @@ same run and episodes:
 - ``uncached``: the context recomputed at every Euler step (the form before the KV cache);
 - ``sync``: KV cache, the run's Euler steps, a replanning tick samples the chunk itself;
 - ``sync-K``: the same with K Euler steps (``--euler-steps``, default 5 and 3);
-- ``async``: KV cache, the next chunk sampled in a background thread ``--async-lead`` ticks early.
+- ``async``: KV cache, the next chunk sampled in a background thread ``--async-lead`` ticks early
+  (``--async-euler-steps``, default the run's and 5).
+
+Three kinds of tick are reported apart: an episode's first (it samples the first chunk itself in
+every mode: there is no earlier observation to start from, and the robot is at rest), the other
+ticks that take a new chunk, and the ticks that only pop the queue.
 
 Ticks start every control period, as on a robot (the rest of each period is slept), so the
 background sampler gets the time a real control loop gives it.
@@ -27,7 +32,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 os.environ.setdefault("TQDM_DISABLE", "1")
 
@@ -43,8 +48,16 @@ REPO = Path(__file__).resolve().parents[1]
 PERIOD_MS = 1000 / 15
 
 
-def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> tuple[list[float], list[float]]:
-    """(ms of ticks that took a new chunk, ms of the other ticks) over ``ticks`` ticks of the env.
+class Ticks(NamedTuple):
+    """Milliseconds per ``act`` call, by kind of tick."""
+
+    first: list[float]  # an episode's first tick (samples the first chunk)
+    chunk: list[float]  # the other ticks that take a new chunk
+    other: list[float]  # ticks that pop the queue
+
+
+def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> Ticks:
+    """``ticks`` ticks of the env, timed.
 
     ``real_time``: ticks start every control period, as on a robot (the rest of a period is slept), so
     that a chunk sampled in the background has the time the robot gives it."""
@@ -53,13 +66,13 @@ def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> t
     policy.reset()
     policy.act(obs, env.task)  # warm-up (allocations, first text encoding)
     policy.reset()
-    chunk_ms, tick_ms = [], []
+    out = Ticks([], [], [])
     next_tick = time.perf_counter()
     for i in range(ticks):
         if real_time:
             time.sleep(max(0.0, next_tick - time.perf_counter()))
             next_tick += PERIOD_MS / 1000
-        replans = i % policy.n_action_steps == 0
+        first = policy._t == 0
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         t0 = time.perf_counter()
@@ -67,13 +80,13 @@ def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> t
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         ms = 1000 * (time.perf_counter() - t0)
-        (chunk_ms if replans else tick_ms).append(ms)
+        (out.first if first else out.chunk if len(chunk) == policy.n_action_steps else out.other).append(ms)
         obs, _, terminated, truncated, _ = env.step(chunk[0])
         if terminated or truncated:
             obs, _ = env.reset(seed=i)
             policy.reset()
     env.close()
-    return chunk_ms, tick_ms
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--euler-steps", type=int, nargs="*", default=[5, 3], help="fewer Euler steps to time")
     p.add_argument("--async-lead", type=int, default=2, help="ticks ahead the asynchronous mode starts a chunk")
+    p.add_argument("--async-euler-steps", type=int, nargs="*", default=[0, 5],
+                   help="Euler steps of the asynchronous settings (0: the run's)")  # fmt: skip
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -91,17 +106,22 @@ def main(argv: list[str] | None = None) -> int:
           f"torch threads {torch.get_num_threads()}")  # fmt: skip
     settings: list[tuple[str, dict[str, Any]]] = [("uncached", {"kv_cache": False}), ("sync", {})]
     settings += [(f"sync-{k}", {"euler_steps": k}) for k in args.euler_steps]
-    settings += [(f"async (lead {args.async_lead})", {"async_lead": args.async_lead})]
+    for k in args.async_euler_steps:
+        steps = {"euler_steps": k} if k else {}
+        settings += [(f"async-{k or 'run'} (lead {args.async_lead})", {"async_lead": args.async_lead, **steps})]
     for name, kwargs in settings:
         policy = ProWAMPolicy.from_run(args.run, device=args.device, **kwargs)
-        chunk_ms, tick_ms = measure(policy, args.ticks, args.device, real_time=True)
+        ticks = measure(policy, args.ticks, args.device, real_time=True)
         policy.close()
         steps = kwargs.get("euler_steps", policy.cfg.flow.infer_steps)
-        worst = max(chunk_ms + tick_ms)
+        running = ticks.chunk + ticks.other
+        worst = max(running)
         print(
-            f"{name:<16} {steps:>2} Euler steps: new-chunk tick median {np.median(chunk_ms):6.1f} ms "
-            f"(p90 {np.percentile(chunk_ms, 90):6.1f}), other ticks median {np.median(tick_ms):5.1f} ms, "
-            f"slowest tick {worst:6.1f} ms = {worst / PERIOD_MS:.0%} of the {PERIOD_MS:.1f} ms period"
+            f"{name:<16} {steps:>2} Euler steps: new-chunk tick median {np.median(ticks.chunk):6.1f} ms "
+            f"(p90 {np.percentile(ticks.chunk, 90):6.1f}), other ticks median {np.median(ticks.other):5.1f} ms, "
+            f"slowest after an episode's first {worst:6.1f} ms = {worst / PERIOD_MS:.0%} of the "
+            f"{PERIOD_MS:.1f} ms period; episode's first tick median {np.median(ticks.first):6.1f} ms "
+            f"({len(ticks.first)} episodes)"
         )
     cfg = policy.cfg
     print(f"policy {args.run} ({cfg.variant}, H_a {cfg.action_horizon}, n_action_steps {policy.n_action_steps}) "

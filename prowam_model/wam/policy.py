@@ -15,7 +15,10 @@ Two speed-ups for real-time control (``bench/bench_policy.py`` measures them):
   the current one runs out, from that tick's observation and Z_t; when it takes over, its first L
   actions (for the ticks already executed from the old chunk) are skipped, as LeRobot's
   asynchronous inference aligns chunks. A tick then waits only if sampling took longer than L
-  control periods. ``async_lead = 0`` (default) samples synchronously.
+  control periods. ``async_lead = 0`` (default) samples synchronously. The cores are split while
+  a chunk is in flight: the sampler thread runs torch on ``sampler_threads`` (default: torch's
+  thread count less one, at least one) and the ticks meanwhile on one, since two thread teams
+  on the same cores slow both (on 2 cores the switching tick waited 3 to 5 times longer).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class ProWAMPolicy:
         seed: int = 0,
         euler_steps: int | None = None,
         async_lead: int = 0,
+        sampler_threads: int | None = None,
         kv_cache: bool = True,
         anchor_latch: bool = True,
     ) -> None:
@@ -72,6 +76,10 @@ class ProWAMPolicy:
                 f"async_lead + n_action_steps <= H_a = {self.cfg.action_horizon}"
             )
         self.async_lead = async_lead
+        # torch threads of the background sampler; the ticks run on one thread while it samples
+        self.sampler_threads = max(1, torch.get_num_threads() - 1) if sampler_threads is None else sampler_threads
+        if self.sampler_threads < 1:
+            raise ValueError(f"sampler_threads {sampler_threads} must be at least 1")
         self.kv_cache = kv_cache  # small backbone: the context's keys and values computed once per chunk
         # small backbone: rewrites the imagined future latents before every Euler step (wam.analysis)
         self.perturb_future: Any = None
@@ -217,9 +225,19 @@ class ProWAMPolicy:
             chunk = self.ee.to_joint(chunk, state)  # (n, 9 + A_other) -> joint targets (n, A)
         return chunk, float(d[0])
 
-    @torch.inference_mode()
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """The remaining action chunk (k, A) in dataset units, k <= n_action_steps; row 0 is executed now."""
+        if self._pending is None:
+            return self._act(observation, instruction)
+        threads = torch.get_num_threads()  # thread-local in torch: the sampler thread keeps its own
+        torch.set_num_threads(1)  # a chunk is being sampled on the other cores
+        try:
+            return self._act(observation, instruction)
+        finally:
+            torch.set_num_threads(threads)
+
+    @torch.inference_mode()
+    def _act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         enc = self.model.progress.encoder
         image = self._image(observation)
         state = self._state_vec(observation)
@@ -236,7 +254,10 @@ class ProWAMPolicy:
             self._queue = list(chunk)
         if self.async_lead and len(self._queue) == self.async_lead and self._pending is None:
             if self._executor is None:
-                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prowam-policy")
+                self._executor = ThreadPoolExecutor(
+                    max_workers=1, thread_name_prefix="prowam-policy", initializer=torch.set_num_threads,
+                    initargs=(self.sampler_threads,),
+                )  # fmt: skip
             batch = self._batch(image, state, text, tmask, z)  # this tick's inputs; sampled while it executes
             self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw)
         chunk = np.stack(self._queue)

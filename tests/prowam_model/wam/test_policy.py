@@ -71,3 +71,40 @@ def test_async_lead_must_fit_the_chunk(stage2: Path) -> None:
         ProWAMPolicy.from_run(stage2, n_action_steps=4, async_lead=5)
     with pytest.raises(ValueError, match="async_lead \\+ n_action_steps <= H_a"):
         ProWAMPolicy.from_run(stage2, n_action_steps=4, async_lead=4)  # TINY_W: H_a = 4
+
+
+def test_async_sampling_splits_the_cores_and_restores_the_callers_threads(stage2: Path) -> None:
+    """The background sampler runs torch on ``sampler_threads``; the ticks while it samples on one thread;
+    the caller's own thread count is back after every tick."""
+    policy = ProWAMPolicy.from_run(stage2, n_action_steps=2, async_lead=1, sampler_threads=3)
+    sample = policy.model.wam.sample
+    seen: list[tuple[str, int]] = []
+
+    def spy_sample(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        seen.append(("sampler", torch.get_num_threads()))
+        return sample(*args, **kwargs)
+
+    step = policy.model.progress.encoder.step
+
+    def spy_step(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        seen.append(("tick" if policy._pending is not None else "tick alone", torch.get_num_threads()))
+        return step(*args, **kwargs)
+
+    policy.model.wam.sample = spy_sample  # type: ignore[method-assign]
+    policy.model.progress.encoder.step = spy_step  # type: ignore[method-assign]
+    obs = {"observation.images.front": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(9, np.float32)}
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        for _ in range(5):
+            policy.act(obs, "pick up the red cube and place it on the blue plate")
+            assert torch.get_num_threads() == 2
+        policy.close()
+    finally:
+        torch.set_num_threads(before)
+    background = [n for who, n in seen[2:] if who == "sampler"]  # seen[1]: the first chunk, on the caller's thread
+    assert seen[0] == ("tick alone", 2) and seen[1] == ("sampler", 2)
+    assert background and set(background) == {3}
+    assert {n for who, n in seen if who == "tick"} == {1}
+    with pytest.raises(ValueError, match="sampler_threads 0 must be at least 1"):
+        ProWAMPolicy.from_run(stage2, async_lead=1, sampler_threads=0)
