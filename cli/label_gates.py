@@ -51,7 +51,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, help="label TOML ([robot], [[arm]], [gates], [[task]] overrides)")
     p.add_argument("--robot", default="", help="example-robot-data robot name (default: from the dataset metadata)")
     p.add_argument("--urdf", default="", help="a URDF instead of a registered robot")
-    p.add_argument("--ee-frame", default="", help="end-effector frame of the robot/URDF")
+    p.add_argument("--mjcf", default="", help="an MJCF scene file (MuJoCo XML) instead; needs --root-body")
+    p.add_argument("--root-body", default="", help="with --mjcf: the body whose subtree is the robot")
+    p.add_argument("--ee-frame", default="", help="end-effector frame of the robot/URDF (an MJCF body or site)")
     p.add_argument("--state-key", default="", help="proprioception feature (default observation.state)")
     p.add_argument("--joint-names", default="", help="comma-separated state names feeding the model joints, in order")
     p.add_argument("--gripper-key", default=None, help='gripper feature (default observation.gripper; "" for none)')
@@ -71,6 +73,8 @@ def _with_flags(cfg: LabelConfig, args: argparse.Namespace) -> LabelConfig:
     for field, value in (
         ("name", args.robot),
         ("urdf", args.urdf),
+        ("mjcf", args.mjcf),
+        ("root_body", args.root_body),
         ("ee_frame", args.ee_frame),
         ("state_key", args.state_key),
     ):

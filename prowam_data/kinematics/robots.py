@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.metadata
+import importlib.util
 import logging
 import site
 import sys
@@ -25,6 +26,10 @@ from types import MappingProxyType
 
 import numpy as np
 import pinocchio as pin
+
+from prowam_data.kinematics.errors import KinematicsError
+from prowam_data.kinematics.errors import preview as _preview
+from prowam_data.kinematics.mjcf import build_mjcf_model
 
 logger = logging.getLogger(__name__)
 
@@ -58,19 +63,18 @@ _FRAME_TYPE_PREFERENCE = (
 )
 
 
-class KinematicsError(ValueError):
-    """The one error type of the kinematics layer (bad robot name, URDF, frame, joints or input)."""
-
-
 @dataclass(frozen=True)
 class RobotSpec:
-    """A registry entry: URDF path relative to example-robot-data's ``robots`` folder."""
+    """A registry entry: URDF path relative to example-robot-data's ``robots`` folder, or an MJCF scene
+    file inside an installed package (``mjcf = "package/relative/path.xml"``) with the robot's root body."""
 
     name: str
     urdf: str
     ee_frame: str
     gripper_joints: tuple[str, ...] = ()
     note: str = ""
+    mjcf: str = ""
+    root_body: str = ""
 
 
 _PANDA_FINGERS = ("panda_finger_joint1", "panda_finger_joint2")
@@ -102,6 +106,16 @@ ROBOTS: Mapping[str, RobotSpec] = MappingProxyType(
             RobotSpec("so101", "so_arm_description/urdf/so101.urdf", "gripper_frame_link", ("gripper",)),
             RobotSpec("z1", "z1_description/urdf/z1.urdf", "gripperStator", ("jointGripper",)),
             RobotSpec("xarm7", "xarm_description/urdf/xarm7.urdf", "link_eef"),
+            RobotSpec(
+                "metaworld_sawyer",
+                "",
+                "endEffector",
+                ("r_close", "l_close"),
+                note="Meta-World v3's Rethink Sawyer (MJCF, needs metaworld); 'endEffector' is the site on the "
+                "hand body; Meta-World's own tcp_center is the midpoint of the finger pads",
+                mjcf="metaworld/assets/sawyer_xyz/sawyer_pick_place_v3.xml",
+                root_body="base",
+            ),
         )
     }
 )
@@ -147,20 +161,26 @@ def find_robots_dir() -> Path:
     )
 
 
-def _preview(names: Sequence[str], limit: int = 12) -> str:
-    """A one-line, truncated list of names for error messages."""
-    shown = ", ".join(repr(n) for n in names[:limit])
-    return f"[{shown}, ... ({len(names) - limit} more)]" if len(names) > limit else f"[{shown}]"
-
-
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def package_file(relpath: str) -> Path:
+    """``package/rest/of/path`` inside the installed package ``package``."""
+    package, _, rest = relpath.partition("/")
+    spec = importlib.util.find_spec(package)
+    if spec is None or not spec.submodule_search_locations:
+        raise KinematicsError(f"package {package!r} (for {relpath}) is not installed")
+    return Path(next(iter(spec.submodule_search_locations))) / rest
+
+
 @cache
-def _build_model(path: str, sha256: str) -> pin.Model:
-    """Parse a URDF once per (path, content); the sha256 key reloads an edited file."""
+def _build_model(path: str, sha256: str, root_body: str = "") -> pin.Model:
+    """Parse a URDF (or, with ``root_body``, an MJCF scene's robot) once per (path, content, root); the
+    sha256 key reloads an edited file."""
     del sha256  # only part of the cache key
+    if root_body:
+        return build_mjcf_model(Path(path), root_body, f"MJCF {path}")
     try:
         return pin.buildModelFromUrdf(path)
     except (RuntimeError, ValueError) as exc:
@@ -173,7 +193,7 @@ def _find_frame_id(model: pin.Model, frame: str, where: str) -> int:
     matches = [i for i, f in enumerate(model.frames) if f.name == frame]
     if not matches:
         available = [f.name for f in model.frames if f.type in (pin.FrameType.BODY, pin.FrameType.OP_FRAME)]
-        raise KinematicsError(f"{where}: no frame {frame!r} in the URDF; link frames are {_preview(available)}")
+        raise KinematicsError(f"{where}: no frame {frame!r} in the model; link frames are {_preview(available)}")
     matches.sort(key=lambda i: _FRAME_TYPE_PREFERENCE.index(model.frames[i].type))
     if len(matches) > 1:
         logger.debug(
@@ -199,7 +219,10 @@ def _check_joints(model: pin.Model, where: str) -> None:
 
 @dataclass(frozen=True, eq=False)
 class Robot:
-    """One loaded robot. ``model`` is shared and must not be mutated; create a ``pin.Data`` per worker."""
+    """One loaded robot. ``model`` is shared and must not be mutated; create a ``pin.Data`` per worker.
+
+    ``urdf_path`` / ``urdf_sha256`` name the description file it was built from: a URDF, or for an MJCF
+    robot (``root_body`` set) the scene file."""
 
     name: str
     urdf_path: Path
@@ -209,6 +232,7 @@ class Robot:
     ee_frame_id: int
     joint_names: tuple[str, ...]
     gripper_joints: tuple[str, ...] = ()
+    root_body: str = ""  # MJCF robots: the scene's body whose subtree is the robot (urdf_path is the scene)
     _idx_q: tuple[int, ...] = field(init=False, repr=False)
     _joint_nq: tuple[int, ...] = field(init=False, repr=False)
 
@@ -320,34 +344,45 @@ class Robot:
         return q
 
 
-def load_robot(name: str = "", urdf: str | Path = "", ee_frame: str = "") -> Robot:
-    """Load a registered robot by ``name``, or any ``urdf`` file with its ``ee_frame``.
+def load_robot(
+    name: str = "", urdf: str | Path = "", ee_frame: str = "", mjcf: str | Path = "", root_body: str = ""
+) -> Robot:
+    """Load a registered robot by ``name``, any ``urdf`` file with its ``ee_frame``, or the robot in an
+    ``mjcf`` scene file: the subtree of ``root_body``, with ``ee_frame`` a body or site name.
 
-    With ``urdf``, ``name`` is free text (default: the file stem); if it is also a registered name,
-    that entry's ee frame and gripper joints are the defaults. ``ee_frame`` overrides the registry.
+    With a file, ``name`` is free text (default: the file stem); if it is also a registered name,
+    that entry's ee frame, gripper joints (and root body) are the defaults. ``ee_frame`` overrides the
+    registry.
     """
     spec = ROBOTS.get(name) if name else None
-    # 1. resolve the URDF path
-    if urdf:
-        urdf_path = Path(urdf).expanduser()
-        name = name or urdf_path.stem
-        where = f"robot {name!r} (URDF {urdf_path})"
+    # 1. resolve the description file
+    if urdf and mjcf:
+        raise KinematicsError(f"load_robot takes a urdf ({urdf}) or an mjcf ({mjcf}) file, not both")
+    if urdf or mjcf:
+        path = Path(urdf or mjcf).expanduser()
+        name = name or path.stem
     elif name:
         if spec is None:
-            raise KinematicsError(f"unknown robot {name!r}; known robots are {list(robot_names())}, or pass urdf=")
-        urdf_path = find_robots_dir() / spec.urdf
-        where = f"robot {name!r} (URDF {urdf_path})"
+            raise KinematicsError(
+                f"unknown robot {name!r}; known robots are {list(robot_names())}, or pass urdf= or mjcf="
+            )
+        path = package_file(spec.mjcf) if spec.mjcf else find_robots_dir() / spec.urdf
     else:
-        raise KinematicsError(f"load_robot needs a robot name (one of {list(robot_names())}) or a urdf path")
-    if not urdf_path.is_file():
-        raise KinematicsError(f"{where}: URDF file not found")
+        raise KinematicsError(f"load_robot needs a robot name (one of {list(robot_names())}), a urdf or an mjcf path")
+    is_mjcf = bool(mjcf) or (not urdf and spec is not None and bool(spec.mjcf))
+    root_body = (root_body or (spec.root_body if spec else "")) if is_mjcf else ""
+    where = f"robot {name!r} ({'MJCF' if is_mjcf else 'URDF'} {path})"
+    if not path.is_file():
+        raise KinematicsError(f"{where}: {'MJCF' if is_mjcf else 'URDF'} file not found")
+    if is_mjcf and not root_body:
+        raise KinematicsError(f"{where}: root_body is required for an MJCF scene (the body whose subtree is the robot)")
     ee_frame = ee_frame or (spec.ee_frame if spec else "")
     if not ee_frame:
-        raise KinematicsError(f"{where}: ee_frame is required for a URDF that is not in the registry")
-    # 2. parse the URDF (cached per path and content)
-    urdf_path = urdf_path.resolve()
-    sha256 = _sha256(urdf_path)
-    model = _build_model(str(urdf_path), sha256)
+        raise KinematicsError(f"{where}: ee_frame is required for a robot that is not in the registry")
+    # 2. parse the file (cached per path, content and root body)
+    path = path.resolve()
+    sha256 = _sha256(path)
+    model = _build_model(str(path), sha256, root_body)
     # 3. check the joints and the end-effector frame
     _check_joints(model, where)
     ee_frame_id = _find_frame_id(model, ee_frame, where)
@@ -358,11 +393,12 @@ def load_robot(name: str = "", urdf: str | Path = "", ee_frame: str = "") -> Rob
     )
     return Robot(
         name=name,
-        urdf_path=urdf_path,
+        urdf_path=path,
         urdf_sha256=sha256,
         ee_frame=ee_frame,
         model=model,
         ee_frame_id=ee_frame_id,
         joint_names=joint_names,
         gripper_joints=gripper_joints,
+        root_body=root_body,
     )

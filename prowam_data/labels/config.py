@@ -122,6 +122,8 @@ class ArmSpec:
     name: str = ""  # robot of this arm (default: [robot] name)
     urdf: str = ""
     ee_frame: str = ""
+    mjcf: str = ""  # or an MJCF scene file ...
+    root_body: str = ""  # ... and the body whose subtree is this arm
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,8 @@ class RobotConfig:
 
     name: str = ""  # example-robot-data robot, e.g. "panda"
     urdf: str = ""  # or a URDF path
+    mjcf: str = ""  # or an MJCF scene file (MuJoCo XML) ...
+    root_body: str = ""  # ... and the body whose subtree is the robot (e.g. Meta-World's "base")
     ee_frame: str = ""  # end-effector frame (default: the registry's)
     state_key: str = OBS_STATE  # proprioception feature (joint positions)
     gripper_key: str = OBS_GRIPPER  # raw gripper width/command per arm ("" = none)

@@ -90,7 +90,12 @@ class GateReport:
 
 def _robot_config(cfg: LabelConfig, meta: DatasetMeta) -> LabelConfig:
     """Fill the robot from the dataset's prowam metadata where the config names none."""
-    if cfg.robot.name or cfg.robot.urdf or (cfg.arms and all(a.name or a.urdf for a in cfg.arms)):
+    if (
+        cfg.robot.name
+        or cfg.robot.urdf
+        or cfg.robot.mjcf
+        or (cfg.arms and all(a.name or a.urdf or a.mjcf for a in cfg.arms))
+    ):
         return cfg
     root = meta.root
     meta_robot = meta.prowam.get("ingest", {}).get("robot", {})
@@ -103,7 +108,7 @@ def _robot_config(cfg: LabelConfig, meta: DatasetMeta) -> LabelConfig:
     if not robot.name and not robot.urdf:
         raise DatasetError(
             f"{root}: no robot for forward kinematics; pass --robot NAME ({', '.join(robot_names())}) "
-            "or --urdf FILE --ee-frame FRAME"
+            "or --urdf FILE --ee-frame FRAME or --mjcf FILE --root-body BODY --ee-frame FRAME"
         )
     return dataclasses.replace(cfg, robot=robot)
 
@@ -122,7 +127,11 @@ def resolve_arms(cfg: LabelConfig, table: DatasetMeta) -> list[Arm]:
     arms = []
     for i, spec in enumerate(specs):
         robot = load_robot(
-            spec.name or cfg.robot.name, spec.urdf or cfg.robot.urdf, spec.ee_frame or cfg.robot.ee_frame
+            spec.name or cfg.robot.name,
+            spec.urdf or cfg.robot.urdf,
+            spec.ee_frame or cfg.robot.ee_frame,
+            mjcf=spec.mjcf or cfg.robot.mjcf,
+            root_body=spec.root_body or cfg.robot.root_body,
         )
         joint_map = dict(spec.joint_map)
         absent = [j for j in (*spec.joints, *spec.joint_map) if j not in state_names]
@@ -288,6 +297,7 @@ def label_gates(
                     "robot": a.robot.name,
                     "urdf": str(a.robot.urdf_path),
                     "urdf_sha256": a.robot.urdf_sha256,
+                    "root_body": a.robot.root_body,  # MJCF robots: "urdf" is the scene file
                     "ee_frame": a.robot.ee_frame,
                     "joints_fed": [int(i) for i in a.q_index],
                     "gripper_column": a.gripper_col,

@@ -56,6 +56,7 @@ class EEActionSpace:
         return {
             "robot": self.robot.name,
             "urdf": str(self.robot.urdf_path),
+            "root_body": self.robot.root_body,  # MJCF robots: "urdf" is the scene file
             "ee_frame": self.robot.ee_frame,
             "action_names": self.action_names,
             "state_names": self.state_names,
@@ -65,8 +66,11 @@ class EEActionSpace:
     def from_dict(cls, d: dict[str, Any]) -> EEActionSpace:
         try:
             robot = load_robot(d["robot"], ee_frame=d["ee_frame"])
-        except KinematicsError:  # not a registered name: the URDF recorded at training time
-            robot = load_robot(d["robot"], urdf=d["urdf"], ee_frame=d["ee_frame"])
+        except KinematicsError:  # not a registered name: the file recorded at training time
+            if d.get("root_body"):
+                robot = load_robot(d["robot"], mjcf=d["urdf"], root_body=d["root_body"], ee_frame=d["ee_frame"])
+            else:
+                robot = load_robot(d["robot"], urdf=d["urdf"], ee_frame=d["ee_frame"])
         return cls(robot, d["action_names"], d["state_names"])
 
     def to_ee(self, actions: np.ndarray) -> np.ndarray:

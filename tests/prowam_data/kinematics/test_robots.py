@@ -44,7 +44,7 @@ def test_every_registered_robot_loads(name: str) -> None:
     spec = ROBOTS[name]
     assert robot.name == name and robot.ee_frame == spec.ee_frame
     assert robot.model.frames[robot.ee_frame_id].name == spec.ee_frame
-    assert robot.urdf_path.is_file() and robot.urdf_path.as_posix().endswith(spec.urdf)
+    assert robot.urdf_path.is_file() and robot.urdf_path.as_posix().endswith(spec.mjcf.partition("/")[2] or spec.urdf)
     assert robot.urdf_sha256 == hashlib.sha256(robot.urdf_path.read_bytes()).hexdigest()
     assert len(robot.joint_names) == robot.model.njoints - 1
     assert set(spec.gripper_joints) <= set(robot.joint_names)
