@@ -1,0 +1,69 @@
+"""The Meta-World recorder: an expert episode logged as MCAP, ingested, labelled; prowam's end-effector
+positions (Pinocchio FK of the logged joints) equal MuJoCo's position of the same site while recording."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from prowam_cli.main import main
+from prowam_data.constants import EE_POS
+
+pytest.importorskip("metaworld")
+mujoco = pytest.importorskip("mujoco")
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _recorder() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("record_metaworld", REPO / "scripts" / "record_metaworld.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_recorded_demonstration_ingests_and_its_fk_matches_the_simulator(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rec = _recorder()
+    site_xpos: list[np.ndarray] = []
+    joint_positions = rec.joint_positions
+
+    def spy(env):  # noqa: ANN001, ANN202 (each step's joints are read once, before the action)
+        inner = env._env
+        sid = mujoco.mj_name2id(inner.model, mujoco.mjtObj.mjOBJ_SITE, "endEffector")
+        site_xpos.append(inner.data.site_xpos[sid].copy())
+        return joint_positions(env)
+
+    monkeypatch.setattr(rec, "joint_positions", spy)
+    logs = tmp_path / "logs"
+    assert rec.main(["--task", "pick-place-v3", "--episodes", "1", "--seed", "0", "--out", str(logs)]) == 0
+    summary = json.loads((logs / "record_summary.json").read_text())
+    assert summary["kept"] == 1 and summary["steps_min"] == len(site_xpos)
+    (mcap,) = logs.glob("*.mcap")
+    assert mcap.name == "pick-place-v3_seed00000.mcap"
+    ds = tmp_path / "ds"
+    mapping = REPO / "configs" / "metaworld" / "mapping.toml"
+    assert main(["ingest", str(logs), "--mapping", str(mapping), "--out", str(ds), "--no-progress"]) == 0
+    assert main(["label-gates", str(ds), "--state-key", "observation.joints", "--no-plots"]) == 0
+    table = pq.read_table(next((ds / "data").rglob("*.parquet")))
+    assert table.num_rows == len(site_xpos)  # one frame per 80 Hz step
+    ee = np.stack(table.column(EE_POS).to_numpy(zero_copy_only=False)).astype(np.float64)  # (T, 3)
+    np.testing.assert_allclose(ee, np.stack(site_xpos), atol=1e-6)  # float32 storage
+    state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))
+    assert state.shape == (len(site_xpos), 4)  # the evaluator's agent_pos
+    assert np.ptp(ee[:, 2]) > 0.02  # the hand moved: the check is not on a still arm
+
+
+def test_unknown_task_is_a_one_line_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = _recorder()
+    assert rec.main(["--task", "pick-place-v9", "--episodes", "1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("record_metaworld: unknown Meta-World task 'pick-place-v9'") and "\n" not in err
