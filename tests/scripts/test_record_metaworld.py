@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from prowam_cli.main import main
-from prowam_data.constants import EE_POS
+from prowam_data.constants import EE_POS, INTERACTION
 
 pytest.importorskip("metaworld")
 mujoco = pytest.importorskip("mujoco")
@@ -52,7 +52,8 @@ def test_recorded_demonstration_ingests_and_its_fk_matches_the_simulator(
     ds = tmp_path / "ds"
     mapping = REPO / "configs" / "metaworld" / "mapping.toml"
     assert main(["ingest", str(logs), "--mapping", str(mapping), "--out", str(ds), "--no-progress"]) == 0
-    assert main(["label-gates", str(ds), "--state-key", "observation.joints", "--no-plots"]) == 0
+    labels = REPO / "configs" / "metaworld" / "labels.toml"
+    assert main(["label-gates", str(ds), "--config", str(labels), "--no-plots"]) == 0
     table = pq.read_table(next((ds / "data").rglob("*.parquet")))
     assert table.num_rows == len(site_xpos)  # one frame per 80 Hz step
     ee = np.stack(table.column(EE_POS).to_numpy(zero_copy_only=False)).astype(np.float64)  # (T, 3)
@@ -60,6 +61,8 @@ def test_recorded_demonstration_ingests_and_its_fk_matches_the_simulator(
     state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))
     assert state.shape == (len(site_xpos), 4)  # the evaluator's agent_pos
     assert np.ptp(ee[:, 2]) > 0.02  # the hand moved: the check is not on a still arm
+    c = np.stack(table.column(INTERACTION).to_numpy(zero_copy_only=False)).ravel()
+    assert 0.2 < c.mean() < 0.6 and c[0] == 0 and c[-1] == 0  # one window around the grasp; approach, transport apart
 
 
 def test_unknown_task_is_a_one_line_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
