@@ -3,10 +3,9 @@ positions (Pinocchio FK of the logged joints) equal MuJoCo's position of the sam
 
 from __future__ import annotations
 
-import importlib.util
 import json
+import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -19,20 +18,13 @@ pytest.importorskip("metaworld")
 mujoco = pytest.importorskip("mujoco")
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _recorder() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("record_metaworld", REPO / "scripts" / "record_metaworld.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+sys.path.insert(0, str(REPO / "scripts"))
+import record_metaworld as rec  # noqa: E402
 
 
 def test_recorded_demonstration_ingests_and_its_fk_matches_the_simulator(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    rec = _recorder()
     site_xpos: list[np.ndarray] = []
     joint_positions = rec.joint_positions
 
@@ -66,7 +58,6 @@ def test_recorded_demonstration_ingests_and_its_fk_matches_the_simulator(
 
 
 def test_unknown_task_is_a_one_line_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    rec = _recorder()
     assert rec.main(["--task", "pick-place-v9", "--episodes", "1", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("record_metaworld: unknown Meta-World task 'pick-place-v9'") and "\n" not in err
