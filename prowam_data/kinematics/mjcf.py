@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from prowam_data.kinematics.errors import KinematicsError, preview
+from prowam_data.kinematics.errors import KinematicsError, first_line, preview
 
 logger = logging.getLogger(__name__)
 
@@ -56,8 +56,7 @@ def compile_scene(path: Path, where: str) -> Any:
     try:
         return mujoco.MjModel.from_xml_path(str(path))
     except ValueError as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise KinematicsError(f"{where}: MuJoCo could not compile it ({first})") from err
+        raise KinematicsError(f"{where}: MuJoCo could not compile it ({first_line(err)})") from err
 
 
 def robot_subtree_xml(scene: Any, root_body: str, where: str) -> str:
@@ -128,8 +127,7 @@ def build_mjcf_model(path: Path, root_body: str, where: str) -> pin.Model:
         try:
             model = pin.buildModelFromMJCF(str(sub))
         except (RuntimeError, ValueError) as err:
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise KinematicsError(f"{where}: Pinocchio could not parse the robot's subtree ({first})") from err
+            raise KinematicsError(f"{where}: Pinocchio could not parse the robot subtree ({first_line(err)})") from err
     for sid in range(scene.nsite):
         name = mujoco.mj_id2name(scene, mujoco.mjtObj.mjOBJ_SITE, sid)
         if not name or not model.existFrame(name):

@@ -27,7 +27,7 @@ from types import MappingProxyType
 import numpy as np
 import pinocchio as pin
 
-from prowam_data.kinematics.errors import KinematicsError
+from prowam_data.kinematics.errors import KinematicsError, first_line
 from prowam_data.kinematics.errors import preview as _preview
 from prowam_data.kinematics.mjcf import build_mjcf_model
 
@@ -184,8 +184,7 @@ def _build_model(path: str, sha256: str, root_body: str = "") -> pin.Model:
     try:
         return pin.buildModelFromUrdf(path)
     except (RuntimeError, ValueError) as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise KinematicsError(f"URDF {path}: Pinocchio could not parse it ({first_line})") from exc
+        raise KinematicsError(f"URDF {path}: Pinocchio could not parse it ({first_line(exc)})") from exc
 
 
 def _find_frame_id(model: pin.Model, frame: str, where: str) -> int:
