@@ -18,10 +18,11 @@ checkpoints run their saved pre/post-processors as ``lerobot-eval`` does). Rows:
   (reduced only through the policies' own flags, for the CPU; printed in the table).
 
 Each row keeps its results in ``OUT/<row>/``: the run, ``train_time.json`` (wall time of every
-training segment), ``closed_loop.json``, ``loss.csv`` and, for the ProWAM rows, ``offline.json``
-(``prowam eval``'s metrics on the held-out episodes: action-chunk L1 by horizon, gate AUROC). A
-rerun skips finished rows, resumes a row's training from its last checkpoint and evaluates rows
-whose training finished, so the table survives interruptions. Prints one table (also
+training segment, a killed one's up to its last write), ``closed_loop.json``, ``loss.csv`` and,
+for the ProWAM rows, ``offline.json`` (``prowam eval``'s metrics on the held-out episodes:
+action-chunk L1 by horizon, gate AUROC). A rerun skips finished rows, resumes a row's training
+from its last checkpoint and evaluates rows whose training finished, so the table survives
+interruptions. Prints one table (also
 ``OUT/table.md`` and ``OUT/table.json``) and draws the loss curves (``OUT/loss_curves.png``)::
 
     .venv/bin/python scripts/closed_loop_table.py runs/dev/dataset --progress runs/dev/progress \\
@@ -170,13 +171,32 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def _timed(out: Path, fn: Any, *args: Any, **kwargs: Any) -> Any:
-    """Run fn and add its wall time to OUT/train_time.json (one entry per training segment)."""
+    """Run fn and add its wall time to OUT/train_time.json (one entry per training segment).
+
+    A segment is marked open while it runs. One that never closed (the process was killed, a
+    working session ended) is closed on the next call at the time of the newest file the row
+    wrote since it started (its last checkpoint or log line), and listed under ``estimated``.
+    """
     path = out / "train_time.json"
-    segments = json.loads(path.read_text())["segments"] if path.is_file() else []
+    record = json.loads(path.read_text()) if path.is_file() else {}
+    segments: list[float] = record.get("segments", [])
+    estimated: list[int] = record.get("estimated", [])
+    if "open_since" in record:
+        started = float(record["open_since"])
+        written = [f.stat().st_mtime for f in out.rglob("*") if f.is_file() and f != path]
+        end = max([w for w in written if w >= started], default=started)
+        estimated.append(len(segments))
+        segments.append(end - started)
+
+    def save(**extra: Any) -> None:
+        keep = {"estimated": estimated} if estimated else {}
+        _write_json(path, {"segments": segments, "total_s": sum(segments), **keep, **extra})
+
     start = time.time()
+    save(open_since=start)
     result = fn(*args, **kwargs)
     segments.append(time.time() - start)
-    _write_json(path, {"segments": segments, "total_s": sum(segments)})
+    save()
     return result
 
 

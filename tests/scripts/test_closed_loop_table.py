@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -127,3 +128,25 @@ def test_rows_expand_ablations_once_each() -> None:
     assert names[0] == "prowam" and names[-1] == "act"
     assert names[1:-1] == list(closed_loop_table.ABLATION_ROWS) and len(set(names)) == len(names)
     assert set(closed_loop_table.ABLATION_ROWS).isdisjoint(closed_loop_table.WAM_ROWS)
+
+
+def test_a_killed_training_segment_keeps_its_time_up_to_its_last_write(tmp_path: Path) -> None:
+    out = tmp_path / "row"
+    (out / "run").mkdir(parents=True)
+
+    def killed() -> None:
+        (out / "run" / "ckpt").write_text("step 750")
+        raise KeyboardInterrupt  # as a session's end stops it
+
+    with pytest.raises(KeyboardInterrupt):
+        closed_loop_table._timed(out, killed)
+    record = json.loads((out / "train_time.json").read_text())
+    assert record["segments"] == [] and "open_since" in record
+    ckpt = out / "run" / "ckpt"
+    written = record["open_since"] + 120.0  # the checkpoint two minutes into the segment
+    os.utime(ckpt, (written, written))
+    assert closed_loop_table._timed(out, lambda: 7) == 7
+    record = json.loads((out / "train_time.json").read_text())
+    assert record["segments"][0] == pytest.approx(120.0, abs=1e-3) and record["estimated"] == [0]
+    assert len(record["segments"]) == 2 and record["total_s"] == pytest.approx(sum(record["segments"]))
+    assert "open_since" not in record
