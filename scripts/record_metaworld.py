@@ -16,8 +16,9 @@ size) with Meta-World's scripted expert acting on the underlying env's 39-d stat
 Every message of step k is stamped k / 80 s after the episode's start (Meta-World's 80 Hz
 control). The MCAP metadata record ``episode`` holds the task, the reset seed and the step count.
 Only successful demonstrations are kept; seeds run upward from ``--seed`` until ``--episodes``
-succeed, and the summary says how many the expert failed. ``configs/metaworld/mapping.toml``
-ingests the files.
+succeed, and the summary says how many the expert failed. A rerun into the same folder goes on
+where the last one stopped (``record_progress.json`` lists each seed's outcome), so ``--episodes``
+can grow between runs. ``configs/metaworld/mapping.toml`` ingests the files.
 
     MUJOCO_GL=egl .venv/bin/python scripts/record_metaworld.py --task pick-place-v3 --episodes 50 \\
         --seed 0 --out runs/metaworld/logs/pick-place-v3
@@ -117,6 +118,33 @@ def record_episode(env: Any, seed: int, max_steps: int, quality: int) -> tuple[l
     return recs, success, k + 1
 
 
+LEDGER = "record_progress.json"
+
+
+def load_ledger(out: Path, task: str, first_seed: int) -> dict[int, int | None]:
+    """Seeds a previous run into ``out`` decided: seed -> steps of a kept episode, None for a failure."""
+    path = out / LEDGER
+    if not path.is_file():
+        return {}
+    ledger = json.loads(path.read_text())
+    if (ledger["task"], ledger["first_seed"]) != (task, first_seed):
+        raise RecordError(
+            f"{path}: recorded task {ledger['task']!r} from seed {ledger['first_seed']}, asked for {task!r} from "
+            f"seed {first_seed}; use another --out"
+        )
+    outcomes = {int(s): v for s, v in ledger["outcomes"].items()}
+    missing = [s for s, v in outcomes.items() if v is not None and not (out / f"{task}_seed{s:05d}.mcap").is_file()]
+    for s in missing:  # a kept log deleted since: record that seed again
+        del outcomes[s]
+    return outcomes
+
+
+def save_ledger(out: Path, task: str, first_seed: int, outcomes: dict[int, int | None]) -> None:
+    tmp = out / (LEDGER + ".tmp")
+    tmp.write_text(json.dumps({"task": task, "first_seed": first_seed, "outcomes": outcomes}, indent=1) + "\n")
+    tmp.replace(out / LEDGER)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="Meta-World v3 task, e.g. pick-place-v3")
@@ -128,36 +156,43 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jpeg-quality", type=int, default=90)
     args = p.parse_args(argv)
     try:
+        outcomes = load_ledger(args.out, args.task, args.seed)
         env = make_env(args.task)
     except RecordError as err:
         print(f"record_metaworld: {err}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     max_failures = args.max_failures or 2 * args.episodes
-    kept, failed, seed, lengths = 0, [], args.seed, []
+    seed = args.seed
     start = time.perf_counter()
-    while kept < args.episodes:
-        recs, success, steps = record_episode(env, seed, args.max_steps, args.jpeg_quality)
-        if success:
-            meta = {"episode": json.dumps({"task": args.task, "seed": seed, "steps": steps, "success": True})}
-            write_log(args.out / f"{args.task}_seed{seed:05d}.mcap", "mcap", TOPICS, recs, metadata=meta)
-            kept += 1
-            lengths.append(steps)
-        else:
-            failed.append(seed)
-            if len(failed) >= max_failures:
-                print(f"record_metaworld: {args.task}: the expert failed {len(failed)} seeds "
-                      f"({failed[:10]}...), {kept} kept; stopping", file=sys.stderr)  # fmt: skip
-                env.close()
-                return 1
+    while sum(v is not None for v in outcomes.values()) < args.episodes:
+        if seed not in outcomes:  # seeds a previous run decided are not recorded again
+            recs, success, steps = record_episode(env, seed, args.max_steps, args.jpeg_quality)
+            if success:
+                meta = {"episode": json.dumps({"task": args.task, "seed": seed, "steps": steps, "success": True})}
+                path = args.out / f"{args.task}_seed{seed:05d}.mcap"
+                part = path.with_suffix(".mcap.part")  # a killed write leaves no truncated log behind
+                write_log(part, "mcap", TOPICS, recs, metadata=meta)
+                part.replace(path)
+            outcomes[seed] = steps if success else None
+            save_ledger(args.out, args.task, args.seed, outcomes)
+        failed = [s for s, v in outcomes.items() if v is None]
+        kept = len(outcomes) - len(failed)
+        if len(failed) >= max_failures:
+            print(f"record_metaworld: {args.task}: the expert failed {len(failed)} seeds "
+                  f"({failed[:10]}...), {kept} kept; stopping", file=sys.stderr)  # fmt: skip
+            env.close()
+            return 1
         seed += 1
         print(f"\r{args.task}: {kept}/{args.episodes} kept, {len(failed)} failed", end="", file=sys.stderr)
     env.close()
     print(file=sys.stderr)
+    failed = [s for s, v in outcomes.items() if v is None]
+    lengths = [v for v in outcomes.values() if v is not None]
     summary = {
-        "task": args.task, "kept": kept, "expert_failed": len(failed), "failed_seeds": failed,
-        "seeds": [args.seed, seed - 1], "steps_min": min(lengths), "steps_max": max(lengths),
-        "wall_s": round(time.perf_counter() - start, 1),
+        "task": args.task, "kept": len(lengths), "expert_failed": len(failed), "failed_seeds": failed,
+        "seeds": [args.seed, max(outcomes)], "steps_min": min(lengths), "steps_max": max(lengths),
+        "wall_s_this_run": round(time.perf_counter() - start, 1),
     }  # fmt: skip
     (args.out / "record_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps(summary))

@@ -61,3 +61,33 @@ def test_unknown_task_is_a_one_line_error(tmp_path: Path, capsys: pytest.Capture
     assert rec.main(["--task", "pick-place-v9", "--episodes", "1", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("record_metaworld: unknown Meta-World task 'pick-place-v9'") and "\n" not in err
+
+
+def test_a_rerun_goes_on_where_the_last_run_stopped(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    recorded: list[int] = []
+
+    def fake_episode(env, seed, max_steps, quality):  # noqa: ANN001, ANN202 (the expert fails on even seeds)
+        recorded.append(seed)
+        return [], seed % 2 == 1, 50 + seed
+
+    monkeypatch.setattr(rec, "record_episode", fake_episode)
+    monkeypatch.setattr(rec, "make_env", lambda task: type("Env", (), {"close": lambda self: None})())
+    out = tmp_path / "logs"
+    argv = ["--task", "pick-place-v3", "--seed", "10", "--out", str(out)]
+    assert rec.main([*argv, "--episodes", "2"]) == 0
+    assert recorded == [10, 11, 12, 13]
+    assert rec.main([*argv, "--episodes", "2"]) == 0 and recorded == [10, 11, 12, 13]  # nothing left to do
+    (out / "pick-place-v3_seed00013.mcap").unlink()  # a kept log deleted: that seed is recorded again
+    assert rec.main([*argv, "--episodes", "3"]) == 0
+    assert recorded == [10, 11, 12, 13, 13, 14, 15]
+    summary = json.loads((out / "record_summary.json").read_text())
+    assert (summary["kept"], summary["failed_seeds"], summary["seeds"]) == (3, [10, 12, 14], [10, 15])
+    assert summary["steps_min"] == 61 and summary["steps_max"] == 65
+    assert sorted(p.name for p in out.glob("*.mcap*")) == [f"pick-place-v3_seed000{s}.mcap" for s in (11, 13, 15)]
+
+
+def test_a_rerun_into_another_tasks_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / rec.LEDGER).write_text(json.dumps({"task": "shelf-place-v3", "first_seed": 0, "outcomes": {}}))
+    assert rec.main(["--task", "pick-place-v3", "--episodes", "1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "recorded task 'shelf-place-v3' from seed 0, asked for 'pick-place-v3'" in err and "\n" not in err
