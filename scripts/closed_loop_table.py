@@ -228,6 +228,29 @@ def wam_configs(path: Path, spec: WAMRow, steps: int, batch: int, seed: int) -> 
     return dataclasses.replace(model_cfg, variant=spec.variant, hpim=hpim, **spec.model), train_cfg
 
 
+def share_autoencoder(args: argparse.Namespace, row: str, model_cfg: Any, run: Path) -> None:
+    """Copy into ``run`` a frozen autoencoder another row of this table fitted with the same config on
+    the same training episodes: refitting it would give the same weights (same frames, seed and
+    config), so the rows share the latent and each saves the fit's minutes."""
+    import shutil
+
+    from prowam_model.wam.latents import load_autoencoder
+
+    if model_cfg.latent != "autoencoder" or (run / "autoencoder").is_dir():
+        return
+    train_ids = [int(i) for i in json.loads((args.progress / "split.json").read_text())["train"]]
+    for other in sorted(args.out.glob("*/run/autoencoder/config.json")):
+        folder = other.parent
+        saved = json.loads(other.read_text())
+        if saved.get("train_episodes") != train_ids:
+            continue
+        if load_autoencoder(folder, model_cfg.autoencoder, model_cfg.image_size) is not None:
+            run.mkdir(parents=True, exist_ok=True)
+            shutil.copytree(folder, run / "autoencoder")
+            print(f"[{row}] the autoencoder fitted for {folder.parent.parent.name}", flush=True)
+            return
+
+
 def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, out: Path) -> Path:
     from prowam_model.checkpoint import last_checkpoint
     from prowam_model.wam.train import train_wam
@@ -238,6 +261,8 @@ def train_wam_row(args: argparse.Namespace, row: str, steps: int, batch: int, ou
     run = out / "run"
     ckpt = last_checkpoint(run) if run.exists() else None
     if ckpt is None or int(ckpt.name) < steps:
+        if ckpt is None:
+            share_autoencoder(args, row, model_cfg, run)
         resume = ckpt is not None
         if run.exists() and not resume:  # nothing to resume: a run that died before its first checkpoint
             import shutil

@@ -150,3 +150,25 @@ def test_a_killed_training_segment_keeps_its_time_up_to_its_last_write(tmp_path:
     assert record["segments"][0] == pytest.approx(120.0, abs=1e-3) and record["estimated"] == [0]
     assert len(record["segments"]) == 2 and record["total_s"] == pytest.approx(sum(record["segments"]))
     assert "open_since" not in record
+
+
+def test_rows_share_one_autoencoder_fit_which_a_refit_reproduces(
+    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from safetensors.torch import load_file
+
+    root, progress, out, args = table_args(sample_dataset, tmp_path, "prowam,joint", "--episodes", "1")
+    ae_toml = WAM_TOML.replace('latent = "pooled_pixels"', 'latent = "autoencoder"') + (
+        "[model.autoencoder]\nwidth = 4\nlatent_channels = 2\ndownsample = 2\ntoken_patch = 2\nsteps = 3\n"
+        "batch_size = 4\n"
+    )
+    (tmp_path / "wam.toml").write_text(ae_toml.replace("latent_resolution = 8\nlatent_patch = 4\n", ""))
+    assert closed_loop_table.main(args) == 0
+    assert "[joint] the autoencoder fitted for prowam" in capsys.readouterr().out
+    shared = load_file(str(out / "joint" / "run" / "autoencoder" / "model.safetensors"))
+    fitted = load_file(str(out / "prowam" / "run" / "autoencoder" / "model.safetensors"))
+    alone = tmp_path / "alone"
+    assert closed_loop_table.main([*args, "--rows", "joint", "--out", str(alone)]) == 0  # its own fit
+    refit = load_file(str(alone / "joint" / "run" / "autoencoder" / "model.safetensors"))
+    assert shared.keys() == fitted.keys() == refit.keys()
+    assert all((shared[k] == fitted[k]).all() and (refit[k] == fitted[k]).all() for k in fitted)
