@@ -67,3 +67,50 @@ def test_a_policy_that_never_moves_is_cut_at_max_steps_with_no_stage() -> None:
         MetaworldTask("pick-place-v9")
     with pytest.raises(EnvError, match="max_steps must be >= 1, got 0"):
         MetaworldTask("pick-place-v3", max_steps=0)
+
+
+def test_a_prowam_policy_trained_on_recorded_episodes_steps_lerobots_env(tmp_path) -> None:  # noqa: ANN001
+    """Recorder -> ingest -> labels -> both stages (tiny) -> ProWAMPolicy stepping LeRobot's MetaworldEnv."""
+    import sys
+    from pathlib import Path
+
+    from wam_helpers import TINY_P, TINY_W
+
+    from prowam_cli.main import main
+    from prowam_model.progress.train import TrainConfig, train_progress
+    from prowam_model.wam.policy import ProWAMPolicy
+    from prowam_model.wam.train import WAMTrainConfig, train_wam
+
+    repo = Path(__file__).resolve().parents[2]
+    sys.path.insert(0, str(repo / "scripts"))
+    import record_metaworld
+
+    logs, ds = tmp_path / "logs", tmp_path / "ds"
+    assert record_metaworld.main(["--task", "pick-place-v3", "--episodes", "2", "--out", str(logs)]) == 0
+    mapping, labels = repo / "configs" / "metaworld" / "mapping.toml", repo / "configs" / "metaworld" / "labels.toml"
+    assert main(["ingest", str(logs), "--mapping", str(mapping), "--out", str(ds), "--no-progress"]) == 0
+    assert main(["label-gates", str(ds), "--config", str(labels), "--no-plots"]) == 0
+    assert main(["label-prefix", str(ds)]) == 0
+    progress = tmp_path / "progress"
+    train_progress(ds, progress, TINY_P, TrainConfig(steps=2, batch_size=2, window=4, checkpoint_every=2, log_every=1))
+    run = tmp_path / "wam"
+    train_wam(ds, run, progress, TINY_W, WAMTrainConfig(steps=2, batch_size=2, warmup_steps=0, checkpoint_every=2))
+    policy = ProWAMPolicy.from_run(run, seed=0)
+    env = MetaworldTask("pick-place-v3", max_steps=5)
+    seen: list[np.ndarray] = []
+
+    class Recorded:  # the policy, with the actions it sends kept
+        def reset(self) -> None:
+            policy.reset()
+
+        def act(self, observation: Mapping[str, np.ndarray], instruction: str) -> np.ndarray:
+            assert instruction == "Pick and place a puck to a goal" and observation[IMAGE_KEY].shape == (480, 480, 3)
+            action = policy.act(observation, instruction)
+            seen.append(np.asarray(action))
+            return action
+
+    result = rollout(env, Recorded(), episodes=1, seed=100)
+    env.close()
+    (ep,) = result.episodes
+    assert ep.steps == 5 and len(seen) == 5
+    assert all(a.shape[-1] == 4 and np.isfinite(a).all() for a in seen)  # the env's 4-d action, from the policy
