@@ -2,7 +2,8 @@
 
 Every row trains on the training episodes of the stage-1 run ``--progress`` (its ``split.json``;
 the held-out episodes stay unseen by every row) for the same number of training samples (steps x
-batch), then rolls out in ``prowam/PickPlace-v0`` on the same seeded scenes (``--seed``,
+batch), then rolls out in ``prowam/PickPlace-v0`` (or each ``--env``: the tasks of a multi-task
+dataset, e.g. ``prowam_env.metaworld:prowam/Metaworld-pick-place-v3``) on the same seeded scenes (``--seed``,
 ``--seed + 1``, ...; the generator's episodes are drawn with their own seed, so none of these
 scenes is a training scene), through the same evaluator (``prowam_env.rollout``; LeRobot
 checkpoints run their saved pre/post-processors as ``lerobot-eval`` does). Rows:
@@ -159,6 +160,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--lerobot-batch-size", type=int, default=32, help="batch of the LeRobot rows")
     p.add_argument("--episodes", type=int, default=50, help="closed-loop episodes per row")
     p.add_argument("--seed", type=int, default=1000, help="first env reset seed")
+    p.add_argument(
+        "--env",
+        action="append",
+        help="gymnasium env id or module:id to evaluate every row in; repeat for several (a multi-task "
+        "dataset's tasks), each with --episodes episodes; default prowam/PickPlace-v0",
+    )
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--n-action-steps", type=int, help="prowam rows: actions executed per chunk (default the run's)")
     return p.parse_args(argv)
@@ -353,14 +360,21 @@ def offline_row(args: argparse.Namespace, run: Path, out: Path) -> dict[str, Any
     return json.loads(path.read_text())
 
 
-def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> dict[str, Any]:
-    path = out / "closed_loop.json"
+def closed_loop_file(out: Path, env_id: str) -> Path:
+    """OUT/<row>/closed_loop.json for the sample task, closed_loop_<env>.json for any other env."""
+    import prowam_env
+
+    if env_id == prowam_env.ENV_ID:
+        return out / "closed_loop.json"
+    return out / f"closed_loop_{re.sub(r'[^A-Za-z0-9.-]+', '_', env_id)}.json"
+
+
+def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env_id: str) -> dict[str, Any]:
+    path = closed_loop_file(out, env_id)
     if path.is_file():
         return json.loads(path.read_text())
-    import gymnasium as gym
-
-    import prowam_env  # noqa: F401 (registers prowam/PickPlace-v0)
     from prowam_env.rollout import rollout
+    from prowam_model.wam.closed_loop import make_env
 
     if row in ALL_WAM_ROWS:
         from prowam_model.wam.policy import ProWAMPolicy
@@ -372,21 +386,25 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path) -> 
 
         policy = LeRobotPolicy(model, seed=args.seed)
         params = policy.parameters
-    env = gym.make(prowam_env.ENV_ID)
+    env = make_env(env_id)
     try:
-        print(f"[{row}] closed loop, {args.episodes} episodes from seed {args.seed}", flush=True)
+        print(f"[{row}] closed loop in {env_id}, {args.episodes} episodes from seed {args.seed}", flush=True)
         result = rollout(env.unwrapped, policy, args.episodes, args.seed, progress=True).to_dict()
     finally:
         env.close()
+        getattr(policy, "close", lambda: None)()  # a ProWAM policy's background sampler, if any
     result["trainable_parameters"] = int(params)
+    result["env"] = env_id
     _write_json(path, result)
     return result
 
 
 def table(rows: list[dict[str, Any]]) -> str:
+    """One line per row and env (an env column when the rows were evaluated in several)."""
+    several = len({r.get("env") for r in rows}) > 1
     head = (
-        "| row | flags | samples (steps x batch) | success [95% Wilson] | S_1 | S_2 | S_3 "
-        "| mean length | train wall | trainable params | held-out L1 (step 1 / last) | gate AUROC |"
+        "| row | " + ("env | " if several else "") + "flags | samples (steps x batch) | success [95% Wilson] "
+        "| S_1 | S_2 | S_3 | mean length | train wall | trainable params | held-out L1 (step 1 / last) | gate AUROC |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -400,12 +418,15 @@ def table(rows: list[dict[str, Any]]) -> str:
         )
         auroc = f"{off['gate_auroc']:.3f}" if off and off.get("gate_auroc") is not None else "-"
         lines.append(
-            f"| {r['row']} | {r['flags'] or '-'} | {r['steps'] * r['batch']} ({r['steps']} x {r['batch']}) | "
+            f"| {r['row']} | "
+            + (f"{r.get('env')} | " if several else "")
+            + f"{r['flags'] or '-'} | {r['steps'] * r['batch']} ({r['steps']} x {r['batch']}) | "
             f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {s['S_1']:.2f} | {s['S_2']:.2f} | {s['S_3']:.2f} | "
             f"{r['mean_steps']:.1f} | {r['train_wall_s'] / 60:.0f} min | {r['trainable_parameters'] / 1e6:.2f} M | "
             f"{l1} | {auroc} |"
         )
-    lines += ["", *(f"- {r['row']}: {r['paper']}" for r in rows)]  # where each row stands in the paper
+    papers = dict.fromkeys(f"- {r['row']}: {r['paper']}" for r in rows)
+    lines += ["", *papers]  # where each row stands in the paper
     return "\n".join(lines)
 
 
@@ -452,6 +473,9 @@ def main(argv: list[str] | None = None) -> int:
     train_ids = [int(i) for i in split["train"]]
     _, wam_train = load_wam_config(args.wam_config)
     samples = args.samples or wam_train.steps * wam_train.batch_size
+    import prowam_env
+
+    envs = list(dict.fromkeys(args.env or [prowam_env.ENV_ID]))
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     for name in names:
@@ -467,15 +491,18 @@ def main(argv: list[str] | None = None) -> int:
         else:
             model = train_lerobot_row(args, name, steps, batch, train_ids, out)
             flags = " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
-        result = evaluate_row(args, name, model, out)
         wall = (
             json.loads((out / "train_time.json").read_text())["total_s"] if (out / "train_time.json").is_file() else 0.0
         )
-        results.append(
-            {"row": name, "flags": flags, "steps": steps, "batch": batch, "train_wall_s": wall, "offline": offline,
-             "paper": ALL_WAM_ROWS[name].paper if name in ALL_WAM_ROWS else "stock LeRobot", **result}
-        )  # fmt: skip
-        print(f"[{name}] success {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
+        for env_id in envs:
+            result = evaluate_row(args, name, model, out, env_id)
+            results.append(
+                {"row": name, "flags": flags, "steps": steps, "batch": batch, "train_wall_s": wall,
+                 "offline": offline, "paper": ALL_WAM_ROWS[name].paper if name in ALL_WAM_ROWS else "stock LeRobot",
+                 **result, "env": env_id}
+            )  # fmt: skip
+            where = f" in {env_id}" if len(envs) > 1 else ""
+            print(f"[{name}] success{where} {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
     text = table(results)
     (args.out / "table.md").write_text(text + "\n")
     _write_json(args.out / "table.json", [{k: v for k, v in r.items() if k != "per_episode"} for r in results])

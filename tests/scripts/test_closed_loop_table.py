@@ -172,3 +172,28 @@ def test_rows_share_one_autoencoder_fit_which_a_refit_reproduces(
     refit = load_file(str(alone / "joint" / "run" / "autoencoder" / "model.safetensors"))
     assert shared.keys() == fitted.keys() == refit.keys()
     assert all((shared[k] == fitted[k]).all() and (refit[k] == fitted[k]).all() for k in fitted)
+
+
+def test_rows_are_evaluated_in_every_env_given(
+    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import gymnasium as gym
+
+    from prowam_env import PickPlaceConfig
+
+    short = "prowam_test/PickPlaceShort-v0"
+    if short not in gym.registry:  # the sample task cut at 3 steps: another env id, other outcomes
+        gym.register(short, entry_point="prowam_env.pick_place:PickPlaceEnv", kwargs={"config": PickPlaceConfig(3)})
+    _, _, out, args = table_args(
+        sample_dataset, tmp_path, "prowam", "--episodes", "1", "--env", "prowam/PickPlace-v0", "--env", short
+    )
+    assert closed_loop_table.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| row | env | flags |" in printed
+    assert "| prowam | prowam/PickPlace-v0 |" in printed and f"| prowam | {short} |" in printed
+    rows = json.loads((out / "table.json").read_text())
+    assert [r["env"] for r in rows] == ["prowam/PickPlace-v0", short]
+    assert rows[1]["mean_steps"] == 3 and rows[0]["mean_steps"] > 3  # each env's own rollouts
+    assert (out / "prowam" / "closed_loop.json").is_file()
+    assert (out / "prowam" / "closed_loop_prowam_test_PickPlaceShort-v0.json").is_file()
+    assert printed.count("- prowam: the full model") == 1
