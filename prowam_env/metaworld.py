@@ -103,6 +103,31 @@ class MetaworldTask(gym.Env):
         self.inner.close()
 
 
+def camera_calibration(env: MetaworldTask) -> dict[str, Any]:
+    """Pinhole calibration of the frames ``env`` returns (LeRobot's ``corner2`` camera, both image axes
+    flipped as LeRobot flips them), in ``[model.camera]``'s form (``prowam_model.wam.anchors.CameraConfig``):
+    OpenCV optical frame, world = MuJoCo's world, the frame of ``prowam.ee_pos`` for ``metaworld_sawyer``.
+
+    MuJoCo's camera looks along its -z with y up, so the optical frame is ``R diag(1, -1, -1)``; a
+    frame flipped on both axes is that frame turned half a turn about its z axis, ``R diag(-1, 1, -1)``,
+    with the principal point at the centre either way."""
+    import mujoco
+
+    if env._last_pixels is None:
+        raise EnvError("camera_calibration() before reset(): the camera is placed on the first reset")
+    inner = env.inner._env
+    cid = mujoco.mj_name2id(inner.model, mujoco.mjtObj.mjOBJ_CAMERA, env.inner.camera_name)
+    height, width = env._last_pixels.shape[:2]
+    f = 0.5 * height / np.tan(np.deg2rad(float(inner.model.cam_fovy[cid])) / 2.0)  # MuJoCo's fovy is vertical
+    R = inner.data.cam_xmat[cid].reshape(3, 3) @ np.diag([-1.0, 1.0, -1.0])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, inner.data.cam_xpos[cid]
+    return {
+        "width": int(width), "height": int(height), "fx": float(f), "fy": float(f),
+        "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0, "T_world_camera": T.tolist(),
+    }  # fmt: skip
+
+
 def register_all() -> list[str]:
     """Register ``prowam/Metaworld-<task>`` for every task LeRobot describes; the ids."""
     from lerobot.envs.metaworld import TASK_DESCRIPTIONS

@@ -114,3 +114,46 @@ def test_a_prowam_policy_trained_on_recorded_episodes_steps_lerobots_env(tmp_pat
     (ep,) = result.episodes
     assert ep.steps == 5 and len(seen) == 5
     assert all(a.shape[-1] == 4 and np.isfinite(a).all() for a in seen)  # the env's 4-d action, from the policy
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_the_camera_calibration_projects_the_object_where_the_frame_shows_it(seed: int) -> None:
+    import cv2
+
+    from prowam_env.metaworld import camera_calibration
+    from prowam_model.wam.anchors import CameraConfig
+
+    env = MetaworldTask("pick-place-v3")
+    obs, _ = env.reset(seed=seed)
+    camera = CameraConfig(**camera_calibration(env))
+    inner = env.inner._env
+    obj = inner._get_pos_objects().copy()
+    inner._set_obj_xyz(obj + np.array([0.0, 0.0, -1.0]))  # the puck under the table: out of the frame
+    without = env.inner.render()  # LeRobot's own render, flipped as its observations are
+    env.close()
+    moved = np.abs(obs[IMAGE_KEY].astype(int) - without.astype(int)).sum(axis=2) > 30  # (H, W)
+    n, _, stats, centres = cv2.connectedComponentsWithStats(moved.astype(np.uint8))
+    blobs = centres[1:][stats[1:, cv2.CC_STAT_AREA] >= 20]  # (N, 2) x, y of what changed: the puck and more
+    (uv,), (inside,) = camera.project(obj[None])
+    uv_px = ((uv + 1.0) * np.array([camera.width, camera.height]) - 1.0) / 2.0
+    assert inside and np.linalg.norm(blobs - uv_px, axis=1).min() < 4  # on the puck's pixels, within 4 px of 480
+    flipped = np.array([camera.width - 1, camera.height - 1]) - uv_px  # where an unflipped calibration would put it
+    assert np.linalg.norm(blobs - flipped, axis=1).min() > 30
+    assert camera.width == camera.height == 480 and camera.cx == 239.5
+
+
+def test_the_metaworld_recipe_carries_the_envs_camera() -> None:
+    from pathlib import Path
+
+    from prowam_env.metaworld import camera_calibration
+    from prowam_model.wam.train import load_wam_config
+
+    model_cfg, _ = load_wam_config(Path(__file__).resolve().parents[2] / "configs" / "metaworld" / "wam_anchors.toml")
+    for task in ("pick-place-v3", "shelf-place-v3"):
+        env = MetaworldTask(task)
+        env.reset(seed=0)
+        calibration = camera_calibration(env)
+        env.close()
+        for key, value in calibration.items():
+            np.testing.assert_allclose(getattr(model_cfg.camera, key), value, atol=1e-9, err_msg=f"{task} {key}")
+    assert model_cfg.anchors == 2 and model_cfg.action_space == "joint" and not model_cfg.anchor_frame
