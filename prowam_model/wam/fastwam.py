@@ -66,6 +66,7 @@ class FastJointWAM(nn.Module):
         text_dim: int,
         progress_dim: int,
         progress_tokens: int,
+        prev_action_dim: int | None = None,  # a_{t-1} in the dataset's units (joints when chunks are "ee")
     ) -> None:
         super().__init__()
         self.cfg = cfg
@@ -85,7 +86,7 @@ class FastJointWAM(nn.Module):
             self.hpim.to(self.backbone.device)
         # the "stateless" / "time_only" stand-ins for SS-DTPE's Z_t (None with ss_dtpe)
         self.stateless, self.time_progress = progress_sources(
-            cfg, f.latent_dim, action_dim, text_dim, progress_tokens, progress_dim
+            cfg, f.latent_dim, prev_action_dim or action_dim, text_dim, progress_tokens, progress_dim
         )
         for module in (self.stateless, self.time_progress):
             if module is not None:

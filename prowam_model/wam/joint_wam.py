@@ -332,7 +332,14 @@ class JointWAM(nn.Module):
     """
 
     def __init__(
-        self, cfg: WAMConfig, action_dim: int, state_dim: int, text_dim: int, progress_dim: int, progress_tokens: int
+        self,
+        cfg: WAMConfig,
+        action_dim: int,
+        state_dim: int,
+        text_dim: int,
+        progress_dim: int,
+        progress_tokens: int,
+        prev_action_dim: int | None = None,  # a_{t-1} in the dataset's units (joints when chunks are "ee")
     ) -> None:
         super().__init__()
         self.cfg = cfg
@@ -378,7 +385,7 @@ class JointWAM(nn.Module):
         self.action_head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, action_dim))
         self.hpim = HPIM(cfg.hpim, cfg.layers, d, c, text_dim, progress_dim) if cfg.uses_hpim else None
         self.stateless, self.time_progress = progress_sources(
-            cfg, c, action_dim, text_dim, progress_tokens, progress_dim
+            cfg, c, prev_action_dim or action_dim, text_dim, progress_tokens, progress_dim
         )
         self.flow = RectifiedFlow(cfg.flow)
 

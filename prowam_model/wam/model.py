@@ -69,6 +69,7 @@ def build_wam(
         text_dim=pc.text_dim,
         progress_dim=pc.hidden,
         progress_tokens=pc.progress_tokens,
+        prev_action_dim=progress.encoder.action_dim,  # a_{t-1} as SS-DTPE reads it: the dataset's action
     )
     if fastwam is None:
         return ProWAM(progress, JointWAM(cfg, **kwargs))

@@ -75,3 +75,22 @@ def test_a_run_with_ee_chunks_acts_in_joint_targets(
     # LeRobot's policy has no IK: exporting the run is refused with the reason, not a traceback
     assert main(["export", str(run), "--out", str(root.parent / "wam_ee_export")]) != 0
     assert "rolled out by `prowam eval --env` only" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("source", ["stateless", "time_only"])
+def test_stand_in_progress_reads_the_datasets_previous_action_beside_ee_chunks(
+    stage1: tuple[Path, Path], source: str
+) -> None:
+    """a_{t-1} is the dataset's (8 joint targets) while the chunks are 10-d end-effector targets."""
+    root, progress = stage1
+    run = root.parent / f"wam_ee_{source}"
+    cfg = dataclasses.replace(TINY_W, action_space="ee", progress_source=source)
+    train_wam(root, run, progress, cfg, WAMTrainConfig(steps=2, batch_size=4, warmup_steps=0, log_every=1))
+    policy = ProWAMPolicy.from_run(run)
+    env = PickPlaceEnv()
+    obs, info = env.reset(seed=1000)
+    for _ in range(2):  # the second tick feeds the executed action back as a_{t-1}
+        chunk = policy.act(obs, info["task"])
+        obs, *_ = env.step(chunk[0])
+    env.close()
+    assert chunk.shape[1] == 8 and np.isfinite(chunk).all()
