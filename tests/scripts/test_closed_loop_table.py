@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from wam_helpers import tiny_stage1
 
@@ -197,3 +198,36 @@ def test_rows_are_evaluated_in_every_env_given(
     assert (out / "prowam" / "closed_loop.json").is_file()
     assert (out / "prowam" / "closed_loop_prowam_test_PickPlaceShort-v0.json").is_file()
     assert printed.count("- prowam: the full model") == 1
+
+
+def test_every_rows_stage_2_trains_with_the_recipes_options(sample_dataset: Path, tmp_path: Path) -> None:
+    """A row's WAM switches on top of anchors, end-effector chunks and the anchor frame (the recipe):
+    a training step and a policy tick, so no row of a long table dies hours in (HPIM-only once did)."""
+    import dataclasses
+
+    from wam_helpers import TINY_W, sample_camera
+
+    from prowam_env import PickPlaceEnv
+    from prowam_model.wam.policy import ProWAMPolicy
+    from prowam_model.wam.train import WAMTrainConfig, train_wam
+
+    root, progress = tiny_stage1(sample_dataset, tmp_path / "base")
+    recipe = dataclasses.replace(
+        TINY_W, anchors=2, anchor_width=8, camera=sample_camera(), action_space="ee", anchor_frame=True
+    )
+    env = PickPlaceEnv()
+    obs, info = env.reset(seed=1000)
+    # the rows that wire the model differently (variant, progress source or routing, modulation path);
+    # the other HPIM switches change values inside the same modules, which tests/prowam_model covers
+    wiring = {
+        k: v for k, v in closed_loop_table.ALL_WAM_ROWS.items() if v.variant != "prowam" or v.model or "path" in v.hpim
+    }
+    assert {"joint", "hpim_only", "time_only", "path_all_future", "path_action_visual", "hpim_context"} <= set(wiring)
+    for name, spec in {"prowam": closed_loop_table.WAM_ROWS["prowam"], **wiring}.items():
+        hpim = dataclasses.replace(recipe.hpim, **spec.hpim)
+        cfg = dataclasses.replace(recipe, variant=spec.variant, hpim=hpim, **spec.model)
+        run = tmp_path / name
+        train_wam(root, run, progress, cfg, WAMTrainConfig(steps=1, batch_size=2, warmup_steps=0, log_every=1))
+        chunk = ProWAMPolicy.from_run(run, seed=0).act(obs, info["task"])
+        assert chunk.shape[1] == 8 and np.isfinite(chunk).all(), name
+    env.close()
