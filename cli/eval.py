@@ -69,6 +69,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "(0: synchronous)",
     )
     p.add_argument(
+        "--async-inpaint",
+        action="store_true",
+        help="closed loop, with --async-lead L: fix the next chunk's first L actions to those executed meanwhile "
+        "and sample the rest to continue them (small backbone)",
+    )
+    p.add_argument(
         "--relocate-anchors",
         action="store_true",
         help="closed loop, runs with wam.anchors: locate the anchors again in every chunk's frame (default: keep "
@@ -197,7 +203,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
         m = evaluate_closed_loop(
             args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
             progress=sys.stderr.isatty(), euler_steps=args.euler_steps, async_lead=args.async_lead,
-            anchor_latch=not args.relocate_anchors,
+            anchor_latch=not args.relocate_anchors, async_inpaint=args.async_inpaint,
         )  # fmt: skip
     except (EnvSetupError, EnvError, PolicyError, ValueError) as err:
         return fail(str(err))

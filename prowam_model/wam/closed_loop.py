@@ -44,6 +44,7 @@ def evaluate_closed_loop(
     euler_steps: int | None = None,
     async_lead: int = 0,
     anchor_latch: bool = True,
+    async_inpaint: bool = False,
 ) -> dict[str, Any]:
     """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
     from prowam_env.rollout import rollout
@@ -52,7 +53,7 @@ def evaluate_closed_loop(
         raise ValueError(f"--episodes must be >= 1 for a closed-loop eval, got {episodes}")
     policy = ProWAMPolicy.from_run(
         run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead,
-        anchor_latch=anchor_latch,
+        anchor_latch=anchor_latch, async_inpaint=async_inpaint,
     )  # fmt: skip
     env = make_env(env_name)
     try:
@@ -67,6 +68,7 @@ def evaluate_closed_loop(
         "n_action_steps": policy.n_action_steps,
         "euler_steps": euler_steps,
         "async_lead": async_lead,
+        "async_inpaint": async_inpaint,
         "anchor_latch": anchor_latch if policy.cfg.anchors else None,
         "variant": policy.cfg.variant,
         **result.to_dict(),

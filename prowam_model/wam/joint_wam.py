@@ -622,6 +622,7 @@ class JointWAM(nn.Module):
         kv_cache: bool = True,
         perturb_future: Callable[[Tensor], Tensor] | None = None,
         anchor_uv: Tensor | None = None,
+        action_prefix: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Euler sampling of both streams from noise: actions (B, H_a, A), future latents (B, F, C), d_t (B,).
 
@@ -630,6 +631,11 @@ class JointWAM(nn.Module):
         rounding: the clean context attends to itself alone). ``perturb_future`` (the "does imagination
         help" analysis) rewrites the future latents (B, F, C) the actions attend to before every step.
         ``anchor_uv`` (B, K, 2) replaces the anchor head's positions (a policy that keeps the first frame's).
+        ``action_prefix`` (B, L, A), normalised absolute actions, fixes the chunk's first L actions (those a
+        robot executes from its previous chunk while this one is sampled): before every Euler step they are
+        put on their noise path, (1 - sigma) prefix + sigma eps with this sample's own eps, so the rest of
+        the chunk is denoised to continue them, and the result starts with them exactly (inpainting, as
+        real-time chunking does for asynchronous execution; not in the paper).
         """
         b, dev = batch.image.shape[0], batch.image.device
         cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
@@ -650,15 +656,32 @@ class JointWAM(nn.Module):
         x_v = torch.randn(b, layout.future, self.latents.channels, device=dev, generator=generator)
         x_a = torch.randn(b, self.cfg.action_horizon, self.action_dim, device=dev, generator=generator)
         cache = self.context_cache(context, layout, allowed) if kv_cache else None
+        known = None
+        if action_prefix is not None:
+            if action_prefix.shape[0] != b or action_prefix.shape[2] != self.action_dim:
+                shape = tuple(action_prefix.shape)
+                raise ValueError(f"action_prefix must be (B={b}, L, A={self.action_dim}), got {shape}")
+            if not 0 < action_prefix.shape[1] < self.cfg.action_horizon:
+                raise ValueError(
+                    f"action_prefix length {action_prefix.shape[1]} must be in [1, H_a = {self.cfg.action_horizon})"
+                )
+            known = action_prefix.to(x_a.dtype)
+            if ref is not None:
+                known = known - self.reference_shift(ref, x_a.shape[-1])  # into the anchor frame the chunk is in
+            eps_known = x_a[:, : known.shape[1]].clone()  # (B, L, A) this sample's noise of the fixed rows
         sigmas, deltas = self.flow.grid(dev)
         for sigma, delta in zip(sigmas, deltas, strict=True):
             s = sigma.expand(b)
+            if known is not None:
+                x_a[:, : known.shape[1]] = (1.0 - sigma) * known + sigma * eps_known
             if perturb_future is not None:
                 x_v = perturb_future(x_v)
             v_vid, v_act, _ = self.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, record=record,
                                               cache=cache)  # fmt: skip
             x_v = self.flow.step(x_v, v_vid, delta)
             x_a = self.flow.step(x_a, v_act, delta)
+        if known is not None:
+            x_a[:, : known.shape[1]] = known
         if ref is not None:
             x_a = x_a + self.reference_shift(ref, x_a.shape[-1])  # back to normalised absolute targets
         return x_a, x_v, d

@@ -62,6 +62,7 @@ class ProWAMPolicy:
         sampler_threads: int | None = None,
         kv_cache: bool = True,
         anchor_latch: bool = True,
+        async_inpaint: bool = False,
     ) -> None:
         self.model = model.to(device).eval()
         self.config = config
@@ -76,6 +77,11 @@ class ProWAMPolicy:
                 f"async_lead + n_action_steps <= H_a = {self.cfg.action_horizon}"
             )
         self.async_lead = async_lead
+        # asynchronous mode, small backbone: the next chunk's first async_lead actions are fixed to the ones
+        # the robot executes from the current chunk meanwhile, and the rest is sampled to continue them
+        if async_inpaint and not isinstance(model.wam, JointWAM):
+            raise ValueError("async_inpaint needs the small backbone (JointWAM); the Fast-WAM sampler is LeRobot's")
+        self.async_inpaint = async_inpaint
         # torch threads of the background sampler; the ticks run on one thread while it samples
         self.sampler_threads = max(1, torch.get_num_threads() - 1) if sampler_threads is None else sampler_threads
         if self.sampler_threads < 1:
@@ -103,7 +109,7 @@ class ProWAMPolicy:
         self.seed = seed
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         self._executor: ThreadPoolExecutor | None = None
-        self._pending: Future[tuple[np.ndarray, float]] | None = None
+        self._pending: Future[tuple[np.ndarray, float, torch.Tensor]] | None = None
         self.reset()
 
     def close(self) -> None:
@@ -130,6 +136,7 @@ class ProWAMPolicy:
         self._prev_action = torch.zeros(1, enc.action_dim, device=self.device)
         self._t = 0
         self._queue: list[np.ndarray] = []
+        self._queue_model: torch.Tensor | None = None  # the queue's actions as the WAM sampled them (normalised)
         self._generator = torch.Generator(device=self.device).manual_seed(self.seed if seed is None else seed)
         self.last_gate: float | None = None
         self._above: bool | None = None  # wam.anchor_frame: the last executed gripper command above the threshold
@@ -206,9 +213,12 @@ class ProWAMPolicy:
             anchor_phase=torch.tensor([self.phase], device=dev) if self.cfg.anchor_frame else None,
         )
 
-    def _plan(self, batch: WAMBatch, skip: int, state: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """Sample a chunk: its actions skip .. skip + n_action_steps - 1 in dataset units, and d_t. With
-        end-effector chunks, ``state`` (the measured state) starts the inverse kinematics."""
+    def _plan(
+        self, batch: WAMBatch, skip: int, state: np.ndarray | None = None, prefix: torch.Tensor | None = None
+    ) -> tuple[np.ndarray, float, torch.Tensor]:
+        """Sample a chunk: its actions skip .. skip + n_action_steps - 1 in dataset units, d_t, and the same
+        actions as the WAM sampled them (normalised, (n, A)). With end-effector chunks, ``state`` (the
+        measured state) starts the inverse kinematics; ``prefix`` (skip, A) fixes the first ``skip``."""
         with torch.inference_mode():  # thread-local: the background sampler sets it itself
             wam = self.model.wam
             extra: dict[str, Any] = {}
@@ -218,12 +228,15 @@ class ProWAMPolicy:
                     if self._anchor_uv is None:  # the episode's first chunk
                         self._anchor_uv = wam.anchor_head(batch.image, batch.text, batch.text_mask)[1]
                     extra["anchor_uv"] = self._anchor_uv
+                if prefix is not None:
+                    extra["action_prefix"] = prefix[None]
             actions, _, d = wam.sample(batch, generator=self._generator, **extra)
-        chunk = self.action_norm.inverse(actions[0, skip : skip + self.n_action_steps].cpu().numpy())  # (n, A)
+        sampled = actions[0, skip : skip + self.n_action_steps]  # (n, A) normalised
+        chunk = self.action_norm.inverse(sampled.cpu().numpy())  # (n, A)
         if self.ee is not None:
             assert state is not None
             chunk = self.ee.to_joint(chunk, state)  # (n, 9 + A_other) -> joint targets (n, A)
-        return chunk, float(d[0])
+        return chunk, float(d[0]), sampled
 
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """The remaining action chunk (k, A) in dataset units, k <= n_action_steps; row 0 is executed now."""
@@ -247,10 +260,11 @@ class ProWAMPolicy:
         z, self._state = enc.step(image, self._prev_action, is_first, text, tmask, t_norm, self._state)
         if not self._queue:
             if self._pending is not None:  # asynchronous: the chunk started async_lead ticks ago
-                chunk, self.last_gate = self._pending.result()
+                chunk, self.last_gate, self._queue_model = self._pending.result()
                 self._pending = None
             else:  # synchronous, or the first tick of an episode
-                chunk, self.last_gate = self._plan(self._batch(image, state, text, tmask, z), 0, self._state_raw)
+                batch = self._batch(image, state, text, tmask, z)
+                chunk, self.last_gate, self._queue_model = self._plan(batch, 0, self._state_raw)
             self._queue = list(chunk)
         if self.async_lead and len(self._queue) == self.async_lead and self._pending is None:
             if self._executor is None:
@@ -259,7 +273,10 @@ class ProWAMPolicy:
                     initargs=(self.sampler_threads,),
                 )  # fmt: skip
             batch = self._batch(image, state, text, tmask, z)  # this tick's inputs; sampled while it executes
-            self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw)
+            prefix = None
+            if self.async_inpaint and self._queue_model is not None:  # the actions executed while it samples
+                prefix = self._queue_model[-self.async_lead :]  # (async_lead, A)
+            self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw, prefix)
         chunk = np.stack(self._queue)
         executed = self._queue.pop(0)
         if self._gripper_threshold is not None and self.ee is not None:  # the phase the next chunk starts in

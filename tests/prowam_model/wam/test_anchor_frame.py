@@ -137,3 +137,16 @@ def test_a_run_in_the_anchor_frame_counts_phases_as_training_does(stage1: tuple[
     assert main(["eval", str(run), "--env", "prowam/PickPlace-v0", "--episodes", "1", "--relocate-anchors",
                  "--out", str(out)]) == 0  # fmt: skip
     assert json.loads((out / "closed_loop.json").read_text())["anchor_latch"] is False
+
+
+def test_an_action_prefix_is_given_and_returned_in_absolute_units_with_the_anchor_frame() -> None:
+    """The chunk is sampled relative to the phase's anchor; a fixed prefix is absolute, whatever the anchor."""
+    wam = framed_wam()
+    batch = random_batch()
+    batch.anchor_phase = torch.tensor([0, 1, 0])
+    prefix = torch.randn(3, 2, 3, generator=torch.Generator().manual_seed(1))  # (B, L, A) normalised absolute
+    uv1 = torch.tensor([[[0.1, 0.2], [-0.3, 0.1]]]).expand(3, -1, -1)
+    for uv in (uv1, uv1 + torch.tensor([0.05, -0.1])):
+        g = torch.Generator().manual_seed(0)
+        actions, _, _ = wam.sample(batch, generator=g, anchor_uv=uv, action_prefix=prefix)
+        torch.testing.assert_close(actions[:, :2], prefix, rtol=0, atol=1e-6)

@@ -94,3 +94,18 @@ def test_no_hpim_and_hpim_plus_context_put_progress_in_the_context() -> None:
             _, a2, _, _ = _velocities(model, batch, torch.randn_like(batch.z), batch.z_prev)
         assert layout.context == batch.text.shape[1] + 1 + model.progress_tokens + model.tokens_per_frame
         assert (a1 - a2).abs().max() > 1e-4
+
+
+def test_an_action_prefix_starts_the_chunk_exactly_and_conditions_the_rest() -> None:
+    wam, batch = random_wam().eval(), random_batch()
+    free, _, _ = wam.sample(batch, generator=torch.Generator().manual_seed(0))
+    prefix = torch.randn(3, 2, 3, generator=torch.Generator().manual_seed(1))  # (B, L, A)
+    fixed, _, _ = wam.sample(batch, generator=torch.Generator().manual_seed(0), action_prefix=prefix)
+    torch.testing.assert_close(fixed[:, :2], prefix, rtol=0, atol=0)
+    assert not torch.allclose(fixed[:, 2:], free[:, 2:], atol=1e-4)  # the rest continues the prefix
+    again, _, _ = wam.sample(batch, generator=torch.Generator().manual_seed(0), action_prefix=prefix)
+    torch.testing.assert_close(again, fixed, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"action_prefix must be \(B=3, L, A=3\), got \(3, 2, 5\)"):
+        wam.sample(batch, action_prefix=torch.zeros(3, 2, 5))
+    with pytest.raises(ValueError, match=r"action_prefix length 6 must be in \[1, H_a = 6\)"):
+        wam.sample(batch, action_prefix=torch.zeros(3, 6, 3))

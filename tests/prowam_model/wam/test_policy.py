@@ -108,3 +108,34 @@ def test_async_sampling_splits_the_cores_and_restores_the_callers_threads(stage2
     assert {n for who, n in seen if who == "tick"} == {1}
     with pytest.raises(ValueError, match="sampler_threads 0 must be at least 1"):
         ProWAMPolicy.from_run(stage2, async_lead=1, sampler_threads=0)
+
+
+@pytest.mark.parametrize("async_lead", [1, 2])
+def test_async_inpainting_fixes_the_next_chunk_to_the_actions_executed_meanwhile(stage2: Path, async_lead: int) -> None:
+    """With async_inpaint the chunk sampled async_lead ticks early gets, as its fixed first actions, the
+    current chunk's last async_lead (normalised, as the WAM sampled them): the ones the robot executes
+    while it samples."""
+    policy = ProWAMPolicy.from_run(stage2, n_action_steps=2, async_lead=async_lead, async_inpaint=True)
+    h_a, a_dim = policy.cfg.action_horizon, policy.model.progress.encoder.action_dim
+    prefixes: list[torch.Tensor | None] = []
+    sampled: list[torch.Tensor] = []
+
+    def fake_sample(batch, generator=None, action_prefix=None, **kwargs):  # noqa: ANN001, ANN202
+        prefixes.append(action_prefix)
+        actions = torch.randn(1, h_a, a_dim, generator=torch.Generator().manual_seed(len(sampled)))
+        sampled.append(actions)
+        return actions, None, torch.zeros(1)
+
+    policy.model.wam.sample = fake_sample  # type: ignore[method-assign]
+    obs = {"observation.images.front": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(9, np.float32)}
+    for _ in range(9):
+        policy.act(obs, "pick up the red cube and place it on the blue plate")
+    policy.close()
+    assert prefixes[0] is None and len(prefixes) >= 4  # the episode's first chunk has nothing before it
+    for k in range(1, len(prefixes)):
+        skip = 0 if k == 1 else async_lead  # chunk k - 1 executes its rows skip .. skip + 1
+        previous = sampled[k - 1][0, skip : skip + 2]  # (n_action_steps, A)
+        torch.testing.assert_close(prefixes[k], previous[-async_lead:][None], rtol=0, atol=0)
+    off = ProWAMPolicy.from_run(stage2, n_action_steps=2, async_lead=async_lead)
+    assert not off.async_inpaint
+    off.close()
