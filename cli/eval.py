@@ -58,6 +58,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stride", type=int, default=1, help="offline wam: evaluate every STRIDE-th frame (default 1)")
     p.add_argument("--seed", type=int, default=0, help="sampling noise seed; with --env the first reset seed")
     p.add_argument("--env", help="closed loop: a gymnasium env id (e.g. prowam/PickPlace-v0)")
+    p.add_argument(
+        "--env-kwargs",
+        help="closed loop: the env's constructor arguments as a JSON object, e.g. '{\"image_size\": 128}'",
+    )
     p.add_argument("--video", type=Path, help="closed loop: write the first rollout as an MP4")
     p.add_argument("--n-action-steps", type=int, help="closed loop: actions executed per chunk (default H_a / 2)")
     p.add_argument("--euler-steps", type=int, help="stage 2: Euler steps per chunk (default: the run's)")
@@ -192,7 +196,7 @@ def _offline_wam(args: argparse.Namespace) -> int:
 
 def _closed_loop(args: argparse.Namespace) -> int:
     from prowam_env import EnvError
-    from prowam_model.wam.closed_loop import EnvSetupError, evaluate_closed_loop
+    from prowam_model.wam.closed_loop import EnvSetupError, evaluate_closed_loop, parse_env_kwargs
     from prowam_model.wam.policy import PolicyError
 
     try:
@@ -204,6 +208,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
             progress=sys.stderr.isatty(), euler_steps=args.euler_steps, async_lead=args.async_lead,
             anchor_latch=not args.relocate_anchors, async_inpaint=args.async_inpaint,
+            env_kwargs=parse_env_kwargs(args.env_kwargs),
         )  # fmt: skip
     except (EnvSetupError, EnvError, PolicyError, ValueError) as err:
         return fail(str(err))

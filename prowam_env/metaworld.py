@@ -6,6 +6,9 @@ prowam_env.metaworld:prowam/Metaworld-pick-place-v3``, ``prowam_env.rollout.roll
 
 - observations under the dataset's keys (``configs/metaworld/mapping.toml``):
   ``observation.images.top`` (the evaluator's ``pixels``) and ``observation.state`` (``agent_pos``);
+- ``image_size`` (optional): frames resized as ``prowam ingest`` resizes them for a mapping's
+  ``width`` / ``height``, for a policy trained on a smaller copy of the frames (``--env-kwargs
+  '{"image_size": 128}'``); ``render()`` keeps the evaluator's full frame;
 - a step cap, ``max_steps`` (default 180: 3 x the longest pick-place expert episode seen here, 59
   steps), since LeRobot's wrapper runs every failed episode to Meta-World's 500 steps whatever
   ``episode_length`` says, 500 renders of about 0.2 s each on a CPU;
@@ -44,7 +47,12 @@ class MetaworldTask(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
 
-    def __init__(self, task: str = "pick-place-v3", max_steps: int = DEFAULT_MAX_STEPS) -> None:
+    def __init__(
+        self,
+        task: str = "pick-place-v3",
+        max_steps: int = DEFAULT_MAX_STEPS,
+        image_size: int | tuple[int, int] | list[int] | None = None,
+    ) -> None:
         from lerobot.envs.metaworld import TASK_DESCRIPTIONS, MetaworldEnv
 
         if task not in TASK_DESCRIPTIONS:
@@ -53,11 +61,18 @@ class MetaworldTask(gym.Env):
             )
         if max_steps < 1:
             raise EnvError(f"max_steps must be >= 1, got {max_steps}")
+        # (H, W) the frames are resized to, as `prowam ingest` resizes with a mapping's width / height
+        size = (image_size, image_size) if isinstance(image_size, int) else image_size
+        if size is not None and (len(size) != 2 or min(size) < 1):
+            raise EnvError(f"image_size must be a size in pixels or [height, width], got {image_size!r}")
+        self.image_size = None if size is None else (int(size[0]), int(size[1]))
         self.inner = MetaworldEnv(task=task, obs_type="pixels_agent_pos")
         self.task = self.inner.task_description  # the instruction
         self.max_steps = max_steps
         self.render_mode = "rgb_array"
         pixels = self.inner.observation_space["pixels"]
+        if self.image_size is not None:
+            pixels = spaces.Box(0, 255, shape=(*self.image_size, 3), dtype=np.uint8)
         self.observation_space = spaces.Dict(
             {IMAGE_KEY: pixels, OBS_STATE: spaces.Box(-1000.0, 1000.0, shape=(4,), dtype=np.float64)}
         )
@@ -69,7 +84,12 @@ class MetaworldTask(gym.Env):
 
     def _obs(self, raw: dict[str, Any]) -> dict[str, np.ndarray]:
         self._last_pixels = raw["pixels"]
-        return {IMAGE_KEY: raw["pixels"], OBS_STATE: np.asarray(raw["agent_pos"], dtype=np.float64)}
+        image = raw["pixels"]
+        if self.image_size is not None:
+            from prowam_data.readers import resize_image
+
+            image = resize_image(image, self.image_size[1], self.image_size[0])
+        return {IMAGE_KEY: image, OBS_STATE: np.asarray(raw["agent_pos"], dtype=np.float64)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):  # noqa: ANN201
         super().reset(seed=seed)

@@ -166,6 +166,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="gymnasium env id or module:id to evaluate every row in; repeat for several (a multi-task "
         "dataset's tasks), each with --episodes episodes; default prowam/PickPlace-v0",
     )
+    p.add_argument(
+        "--env-kwargs",
+        help="every env's constructor arguments as a JSON object, e.g. '{\"image_size\": 128}' for Meta-World "
+        "frames resized as the dataset's were",
+    )
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--n-action-steps", type=int, help="prowam rows: actions executed per chunk (default the run's)")
     return p.parse_args(argv)
@@ -374,7 +379,7 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env
     if path.is_file():
         return json.loads(path.read_text())
     from prowam_env.rollout import rollout
-    from prowam_model.wam.closed_loop import make_env
+    from prowam_model.wam.closed_loop import make_env, parse_env_kwargs
 
     if row in ALL_WAM_ROWS:
         from prowam_model.wam.policy import ProWAMPolicy
@@ -386,7 +391,8 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env
 
         policy = LeRobotPolicy(model, seed=args.seed)
         params = policy.parameters
-    env = make_env(env_id)
+    env_kwargs = parse_env_kwargs(args.env_kwargs)
+    env = make_env(env_id, env_kwargs)
     try:
         print(f"[{row}] closed loop in {env_id}, {args.episodes} episodes from seed {args.seed}", flush=True)
         result = rollout(env.unwrapped, policy, args.episodes, args.seed, progress=True).to_dict()
@@ -394,7 +400,7 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env
         env.close()
         getattr(policy, "close", lambda: None)()  # a ProWAM policy's background sampler, if any
     result["trainable_parameters"] = int(params)
-    result["env"] = env_id
+    result["env"], result["env_kwargs"] = env_id, env_kwargs
     _write_json(path, result)
     return result
 

@@ -20,15 +20,31 @@ class EnvSetupError(ValueError):
     """An environment that cannot be made (unknown id, missing module); the message names it."""
 
 
-def make_env(name: str) -> Any:
+def make_env(name: str, kwargs: dict[str, Any] | None = None) -> Any:
+    """``gym.make(name, **kwargs)``; ``kwargs`` are the env's constructor arguments (``--env-kwargs``)."""
     import gymnasium as gym
 
     import prowam_env  # noqa: F401 (registers prowam/PickPlace-v0)
 
     try:
-        return gym.make(name)
+        return gym.make(name, **(kwargs or {}))
     except (gym.error.Error, ModuleNotFoundError, ImportError) as err:
         raise EnvSetupError(f"--env {name}: cannot make this gymnasium environment ({err})") from err
+    except TypeError as err:  # an argument the env's constructor does not take
+        raise EnvSetupError(f"--env {name} --env-kwargs {kwargs}: {err}") from err
+
+
+def parse_env_kwargs(text: str | None) -> dict[str, Any]:
+    """``--env-kwargs``: a JSON object of the env's constructor arguments, e.g. '{"image_size": 128}'."""
+    if not text:
+        return {}
+    try:
+        kwargs = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise EnvSetupError(f"--env-kwargs {text!r}: not JSON ({err.msg} at character {err.pos})") from err
+    if not isinstance(kwargs, dict):
+        raise EnvSetupError(f"--env-kwargs {text!r}: must be a JSON object of the env's arguments")
+    return kwargs
 
 
 def evaluate_closed_loop(
@@ -45,6 +61,7 @@ def evaluate_closed_loop(
     async_lead: int = 0,
     anchor_latch: bool = True,
     async_inpaint: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
     from prowam_env.rollout import rollout
@@ -55,7 +72,7 @@ def evaluate_closed_loop(
         run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead,
         anchor_latch=anchor_latch, async_inpaint=async_inpaint,
     )  # fmt: skip
-    env = make_env(env_name)
+    env = make_env(env_name, env_kwargs)
     try:
         result = rollout(env.unwrapped, policy, episodes, seed, video_path=video, progress=progress)
     finally:
@@ -64,6 +81,7 @@ def evaluate_closed_loop(
     metrics = {
         "run": str(Path(run).resolve()),
         "env": env_name,
+        "env_kwargs": env_kwargs or {},
         "seed": seed,
         "n_action_steps": policy.n_action_steps,
         "euler_steps": euler_steps,

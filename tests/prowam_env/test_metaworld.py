@@ -157,3 +157,18 @@ def test_the_metaworld_recipe_carries_the_envs_camera() -> None:
         for key, value in calibration.items():
             np.testing.assert_allclose(getattr(model_cfg.camera, key), value, atol=1e-9, err_msg=f"{task} {key}")
     assert model_cfg.anchors == 2 and model_cfg.action_space == "joint" and not model_cfg.anchor_frame
+
+
+def test_frames_can_be_resized_as_ingest_resizes_them() -> None:
+    from prowam_data.readers import resize_image
+
+    full, small = MetaworldTask("pick-place-v3"), MetaworldTask("pick-place-v3", image_size=128)
+    a, _ = full.reset(seed=5)
+    b, _ = small.reset(seed=5)
+    assert small.observation_space[IMAGE_KEY].shape == (128, 128, 3) and b[IMAGE_KEY].shape == (128, 128, 3)
+    np.testing.assert_array_equal(b[IMAGE_KEY], resize_image(a[IMAGE_KEY], 128, 128))
+    assert small.render().shape == (480, 480, 3)  # videos keep the evaluator's frame
+    full.close()
+    small.close()
+    with pytest.raises(EnvError, match=r"image_size must be a size in pixels or \[height, width\], got \[0, 5\]"):
+        MetaworldTask("pick-place-v3", image_size=[0, 5])

@@ -186,14 +186,16 @@ def test_rows_are_evaluated_in_every_env_given(
     if short not in gym.registry:  # the sample task cut at 3 steps: another env id, other outcomes
         gym.register(short, entry_point="prowam_env.pick_place:PickPlaceEnv", kwargs={"config": PickPlaceConfig(3)})
     _, _, out, args = table_args(
-        sample_dataset, tmp_path, "prowam", "--episodes", "1", "--env", "prowam/PickPlace-v0", "--env", short
-    )
+        sample_dataset, tmp_path, "prowam", "--episodes", "1", "--env", "prowam/PickPlace-v0", "--env", short,
+        "--env-kwargs", '{"render_mode": "rgb_array"}',
+    )  # fmt: skip
     assert closed_loop_table.main(args) == 0
     printed = capsys.readouterr().out
     assert "| row | env | flags |" in printed
     assert "| prowam | prowam/PickPlace-v0 |" in printed and f"| prowam | {short} |" in printed
     rows = json.loads((out / "table.json").read_text())
     assert [r["env"] for r in rows] == ["prowam/PickPlace-v0", short]
+    assert all(r["env_kwargs"] == {"render_mode": "rgb_array"} for r in rows)
     assert rows[1]["mean_steps"] == 3 and rows[0]["mean_steps"] > 3  # each env's own rollouts
     assert (out / "prowam" / "closed_loop.json").is_file()
     assert (out / "prowam" / "closed_loop_prowam_test_PickPlaceShort-v0.json").is_file()

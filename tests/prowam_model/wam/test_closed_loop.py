@@ -20,3 +20,21 @@ def test_closed_loop_eval_reports_success_and_stage_completion(
     m = json.loads((out / "closed_loop.json").read_text())
     assert m["episodes"] == 1 and set(m["stage_completion"]) == {"S_1", "S_2", "S_3"}
     assert (tmp_path / "r.mp4").stat().st_size > 0
+
+
+def test_env_kwargs_reach_the_env_and_bad_ones_are_one_line_errors(
+    stage2: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cl"
+    args = ["eval", str(stage2), "--env", "prowam/PickPlace-v0", "--episodes", "1", "--out", str(out)]
+    assert main([*args, "--env-kwargs", '{"render_mode": "rgb_array"}']) == 0
+    assert json.loads((out / "closed_loop.json").read_text())["env_kwargs"] == {"render_mode": "rgb_array"}
+    capsys.readouterr()
+    for kwargs, needle in [
+        ("{render_mode", "--env-kwargs '{render_mode': not JSON"),
+        ("[1, 2]", "must be a JSON object of the env's arguments"),
+        ('{"no_such_argument": 1}', "no_such_argument"),
+    ]:
+        assert main([*args, "--env-kwargs", kwargs]) != 0
+        err = capsys.readouterr().err.strip()
+        assert needle in err and "\n" not in err, err
