@@ -23,7 +23,8 @@ training segment, a killed one's up to its last write), ``closed_loop.json``, ``
 for the ProWAM rows, ``offline.json`` (``prowam eval``'s metrics on the held-out episodes:
 action-chunk L1 by horizon, gate AUROC). A rerun skips finished rows, resumes a row's training
 from its last checkpoint and evaluates rows whose training finished, so the table survives
-interruptions. Prints one table (also
+interruptions (``--report`` prints the finished rows' table and names the others, running
+nothing). Prints one table (also
 ``OUT/table.md`` and ``OUT/table.json``) and draws the loss curves (``OUT/loss_curves.png``)::
 
     .venv/bin/python scripts/closed_loop_table.py runs/dev/dataset --progress runs/dev/progress \\
@@ -170,6 +171,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--env-kwargs",
         help="every env's constructor arguments as a JSON object, e.g. '{\"image_size\": 128}' for Meta-World "
         "frames resized as the dataset's were",
+    )
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="train and evaluate nothing: print the table of the rows finished so far and name the others",
     )
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--n-action-steps", type=int, help="prowam rows: actions executed per chunk (default the run's)")
@@ -483,20 +489,30 @@ def main(argv: list[str] | None = None) -> int:
 
     envs = list(dict.fromkeys(args.env or [prowam_env.ENV_ID]))
     args.out.mkdir(parents=True, exist_ok=True)
-    results = []
+    results, pending = [], []
     for name in names:
         out = args.out / name
-        out.mkdir(exist_ok=True)
         batch = wam_train.batch_size if name in ALL_WAM_ROWS else args.lerobot_batch_size
         steps = math.ceil(samples / batch)
-        offline = None
-        if name in ALL_WAM_ROWS:
+        if args.report:
+            if not all(closed_loop_file(out, e).is_file() for e in envs):
+                pending.append(name)
+                continue
+            model = out  # finished: evaluate_row reads its closed_loop files, nothing is loaded
+            offline = json.loads((out / "offline.json").read_text()) if (out / "offline.json").is_file() else None
+        elif name in ALL_WAM_ROWS:
+            out.mkdir(exist_ok=True)
             model = train_wam_row(args, name, steps, batch, out)
-            flags = ALL_WAM_ROWS[name].flags()
             offline = offline_row(args, model, out)
         else:
+            out.mkdir(exist_ok=True)
             model = train_lerobot_row(args, name, steps, batch, train_ids, out)
-            flags = " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
+            offline = None
+        flags = (
+            ALL_WAM_ROWS[name].flags()
+            if name in ALL_WAM_ROWS
+            else " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
+        )
         wall = (
             json.loads((out / "train_time.json").read_text())["total_s"] if (out / "train_time.json").is_file() else 0.0
         )
@@ -509,7 +525,10 @@ def main(argv: list[str] | None = None) -> int:
             )  # fmt: skip
             where = f" in {env_id}" if len(envs) > 1 else ""
             print(f"[{name}] success{where} {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
-    text = table(results)
+    text = table(results) if results else "(no row finished yet)"
+    if args.report:
+        print(text + (f"\n\nnot finished: {', '.join(pending)}" if pending else ""))
+        return 0
     (args.out / "table.md").write_text(text + "\n")
     _write_json(args.out / "table.json", [{k: v for k, v in r.items() if k != "per_episode"} for r in results])
     plot_losses(args.out, names)

@@ -71,6 +71,11 @@ def test_a_row_trains_evaluates_and_a_rerun_skips_it(
     assert closed_loop_table.main(args) == 0  # finished: nothing is trained or evaluated again
     assert (out / "prowam" / "closed_loop.json").stat().st_mtime_ns == stamp
     assert "training" not in capsys.readouterr().out
+    # --report: the finished rows' table from their files, the others named; nothing trained or written
+    assert closed_loop_table.main([*args, "--rows", "prowam,joint", "--report"]) == 0
+    printed = capsys.readouterr().out
+    assert "| prowam |" in printed and printed.rstrip().endswith("not finished: joint")
+    assert not (out / "joint").exists() and (out / "prowam" / "closed_loop.json").stat().st_mtime_ns == stamp
     assert closed_loop_table.main([*args[:5], "--rows", "bogus"]) == 2
     # the image-swap probe reads the same run: one line per pair, then the mean
     import image_swap_probe
