@@ -30,10 +30,9 @@ from torch import Tensor
 from prowam_data.constants import ANCHOR_GRIPPER
 from prowam_data.dataset import Dataset
 from prowam_env.rollout import rollout
-from prowam_model.episodes import DataError
 from prowam_model.wam.closed_loop import evaluate_closed_loop, make_env
-from prowam_model.wam.data import WAMEpisode, cache_latents, collate, normalizers, prepare
-from prowam_model.wam.eval import trace_episode
+from prowam_model.wam.data import WAMEpisode, collate, normalizers
+from prowam_model.wam.eval import held_out_episodes, trace_episode
 from prowam_model.wam.joint_wam import JointWAM, WAMConfig
 from prowam_model.wam.model import ProWAM
 from prowam_model.wam.policy import ProWAMPolicy
@@ -127,12 +126,8 @@ def future_perturbation(
     wam = _small(model)
     cfg = WAMConfig.from_dict(config["model"])
     root = Path(dataset or config["dataset"])
-    data, text = prepare(root, config["progress_config"], model.progress)
     wanted = [int(i) for i in config["val_episodes"]]
-    held = [e for e in data.episodes if e.base.episode_index in wanted]
-    if not held:
-        raise DataError(f"{root}: none of the held-out episodes {wanted} is in the dataset")
-    cache_latents(root, data, held, wam)
+    held, text = held_out_episodes(config, model, root, wanted)
     std = _latent_std(held)
     stages = progress_stages(Dataset(root), wanted)
     _, action_norm = normalizers(config)
@@ -218,13 +213,8 @@ def attention_analysis(
         raise AnalysisError(f"{run}: variant {wam.cfg.variant!r} has no HPIM modulation to compare")
     cfg = wam.cfg
     root = Path(dataset or config["dataset"])
-    data, text = prepare(root, config["progress_config"], model.progress)
     wanted = [episode] if episode is not None else [int(i) for i in config["val_episodes"]][:1]
-    eps = [e for e in data.episodes if e.base.episode_index in wanted]
-    if not eps:
-        raise DataError(f"{root}: episode {wanted} is not in the dataset")
-    ep = eps[0]
-    cache_latents(root, data, [ep], wam)
+    (ep,), text = held_out_episodes(config, model, root, wanted)
     valid = ep.gate_valid.numpy()
     y = ep.gate_target.numpy()
     picks = {}
@@ -238,12 +228,7 @@ def attention_analysis(
     result: dict[str, Any] = {"episode": ep.base.episode_index, "frames": picks, "maps": {}}
     for label, t in picks.items():
         batch = collate([ep], [(0, t)], cfg, text, model.progress, cfg.mean_episode_length)
-        cur = batch.latents[:, 0]
-        z, z_prev = wam.progress(batch, cur)
-        d, _ = wam.gate(batch, cur, z, z_prev)
-        layout = wam.layout(batch.text.shape[1])
-        allowed = wam.allowed(layout, batch.text_mask)
-        context = wam.context_tokens(batch, cur, z)
+        z, d, layout, allowed, context, _ = wam.sampling_context(batch)
         x_v = torch.randn(1, layout.future, wam.latents.channels, generator=g)
         x_a = torch.randn(1, cfg.action_horizon, wam.action_dim, generator=g)
         sigma = torch.full((1,), 0.5)  # midway along the flow

@@ -217,6 +217,24 @@ def plot_relevance(path: Path, traces: list[EpisodeTrace]) -> None:
     plt.close(fig)
 
 
+def held_out_episodes(
+    config: dict[str, Any], model: ProWAM, dataset: Path, episodes: list[int] | None = None
+) -> tuple[list[WAMEpisode], Any]:
+    """The run's held-out episodes (or ``episodes``) of ``dataset`` as its trainer saw its training ones:
+    in the run's action space, latents cached, anchor targets attached; and the instruction features."""
+    cfg = WAMConfig.from_dict(config["model"])
+    data, text = prepare(dataset, config["progress_config"], model.progress, cfg.action_space)
+    wanted = episodes if episodes is not None else [int(i) for i in config["val_episodes"]]
+    held = [e for e in data.episodes if e.base.episode_index in wanted]
+    if not held:
+        raise DataError(f"{dataset}: none of the episodes {wanted} is in the dataset")
+    cache_latents(dataset, data, held, model.wam)
+    if cfg.anchors and isinstance(model.wam, JointWAM):
+        threshold = float(model.wam.phase_threshold) if cfg.anchor_frame else None
+        attach_anchors(dataset, held, cfg, threshold)
+    return held, text
+
+
 def evaluate_wam(
     run: Path,
     dataset: Path | None = None,
@@ -235,15 +253,7 @@ def evaluate_wam(
         set_euler_steps(model.wam, euler_steps)
     dataset = Path(dataset or config["dataset"])
     cfg = WAMConfig.from_dict(config["model"])
-    data, text = prepare(dataset, config["progress_config"], model.progress, cfg.action_space)
-    wanted = episodes if episodes is not None else [int(i) for i in config["val_episodes"]]
-    held = [e for e in data.episodes if e.base.episode_index in wanted]
-    if not held:
-        raise DataError(f"{dataset}: none of the episodes {wanted} is in the dataset")
-    cache_latents(dataset, data, held, model.wam)
-    if cfg.anchors and isinstance(model.wam, JointWAM):
-        threshold = float(model.wam.phase_threshold) if cfg.anchor_frame else None
-        attach_anchors(dataset, held, cfg, threshold)
+    held, text = held_out_episodes(config, model, dataset, episodes)
     _, action_norm = normalizers(config)
     traces = [
         trace_episode(model, cfg, ep, text, action_norm.inverse, stride, seed, cfg.mean_episode_length) for ep in held

@@ -613,6 +613,27 @@ class JointWAM(nn.Module):
 
     # -- sampling -----------------------------------------------------------------------------
 
+    def sampling_context(
+        self, batch: WAMBatch, anchor_uv: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Layout, Tensor, Tensor, Tensor | None]:
+        """What every Euler step of a chunk shares: Z_t, d_t (B,), the token layout and its attention mask,
+        the context tokens and, with wam.anchor_frame, the reference position (B, 3) of the chunk's frame."""
+        cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
+        z, z_prev = self.progress(batch, cur)  # cur: (B, S, C)
+        d, _ = self.gate(batch, cur, z, z_prev)  # once per frame, shared by every Euler step
+        layout = self.layout(batch.text.shape[1])
+        allowed = self.allowed(layout, batch.text_mask)
+        if anchor_uv is None and self.anchor_head is not None:
+            found = self.anchors(batch)
+            anchor_uv = None if found is None else found[1]  # (B, K, 2)
+        ref = None
+        if self.cfg.anchor_frame:
+            assert anchor_uv is not None
+            if batch.anchor_phase is None:
+                raise ValueError("wam.anchor_frame: sampling needs the batch's anchor_phase")
+            ref = self.reference(anchor_uv, batch.anchor_phase)  # (B, 3)
+        return z, d, layout, allowed, self.context_tokens(batch, cur, z, anchor_uv, ref), ref
+
     @torch.no_grad()
     def sample(
         self,
@@ -638,21 +659,7 @@ class JointWAM(nn.Module):
         real-time chunking does for asynchronous execution; not in the paper).
         """
         b, dev = batch.image.shape[0], batch.image.device
-        cur = batch.latents[:, 0] if batch.latents is not None else self.latents.encode(batch.image[:, None])[:, 0]
-        z, z_prev = self.progress(batch, cur)  # cur: (B, S, C)
-        d, _ = self.gate(batch, cur, z, z_prev)  # once per frame, shared by every Euler step
-        layout = self.layout(batch.text.shape[1])
-        allowed = self.allowed(layout, batch.text_mask)
-        if anchor_uv is None and self.anchor_head is not None:
-            found = self.anchors(batch)
-            anchor_uv = None if found is None else found[1]  # (B, K, 2)
-        ref = None
-        if self.cfg.anchor_frame:
-            assert anchor_uv is not None
-            if batch.anchor_phase is None:
-                raise ValueError("wam.anchor_frame: sampling needs the batch's anchor_phase")
-            ref = self.reference(anchor_uv, batch.anchor_phase)  # (B, 3)
-        context = self.context_tokens(batch, cur, z, anchor_uv, ref)
+        z, d, layout, allowed, context, ref = self.sampling_context(batch, anchor_uv)
         x_v = torch.randn(b, layout.future, self.latents.channels, device=dev, generator=generator)
         x_a = torch.randn(b, self.cfg.action_horizon, self.action_dim, device=dev, generator=generator)
         cache = self.context_cache(context, layout, allowed) if kv_cache else None

@@ -150,3 +150,21 @@ def test_an_action_prefix_is_given_and_returned_in_absolute_units_with_the_ancho
         g = torch.Generator().manual_seed(0)
         actions, _, _ = wam.sample(batch, generator=g, anchor_uv=uv, action_prefix=prefix)
         torch.testing.assert_close(actions[:, :2], prefix, rtol=0, atol=1e-6)
+
+
+def test_the_papers_analyses_run_on_a_run_with_the_recipes_options(stage1: tuple[Path, Path], tmp_path: Path) -> None:
+    """Anchors, end-effector chunks and the anchor frame (the quickstart's recipe): the analyses read the
+    held-out episodes as the trainer did (its action space, anchor targets and phases)."""
+    root, progress = stage1
+    run = root.parent / "wam_recipe_analyses"
+    cfg = dataclasses.replace(TINY_W, anchors=2, anchor_width=8, camera=sample_camera(), action_space="ee",
+                              anchor_frame=True)  # fmt: skip
+    train_wam(root, run, progress, cfg, WAMTrainConfig(steps=2, batch_size=4, warmup_steps=0, log_every=1))
+    out = tmp_path / "att"
+    assert main(["eval", str(run), "--analysis", "attention", "--out", str(out)]) == 0
+    maps = json.loads((out / "analysis.json").read_text())["maps"]
+    assert maps and all(Path(r["png"]).stat().st_size > 0 for r in maps.values())
+    out = tmp_path / "fp"
+    assert main(["eval", str(run), "--analysis", "future-perturbation", "--out", str(out), "--stride", "8"]) == 0
+    offline = json.loads((out / "analysis.json").read_text())["offline"]
+    assert set(offline) == {"none", "near", "long"} and offline["none"]["l1"] > 0
