@@ -24,7 +24,9 @@ for the ProWAM rows, ``offline.json`` (``prowam eval``'s metrics on the held-out
 action-chunk L1 by horizon, gate AUROC). A rerun skips finished rows, resumes a row's training
 from its last checkpoint and evaluates rows whose training finished, so the table survives
 interruptions (``--report`` prints the finished rows' table and names the others, running
-nothing). Prints one table (also
+nothing). A finished row needs only its record (``RECORD_FILES``: a few kB, no checkpoint):
+``--records DIR`` copies every finished row's record to ``DIR/<row>/``, and a table whose OUT holds
+such records goes on with the rows they lack. Prints one table (also
 ``OUT/table.md`` and ``OUT/table.json``) and draws the loss curves (``OUT/loss_curves.png``)::
 
     .venv/bin/python scripts/closed_loop_table.py runs/dev/dataset --progress runs/dev/progress \\
@@ -176,6 +178,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--report",
         action="store_true",
         help="train and evaluate nothing: print the table of the rows finished so far and name the others",
+    )
+    p.add_argument(
+        "--records",
+        type=Path,
+        help="copy every finished row's record (its results, not its checkpoints) to RECORDS/<row>/",
     )
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--n-action-steps", type=int, help="prowam rows: actions executed per chunk (default the run's)")
@@ -411,6 +418,29 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env
     return result
 
 
+def recorded(out: Path, name: str, envs: list[str]) -> bool:
+    """Whether OUT/<row> holds the row's record: its closed-loop result in every env (and, for a ProWAM
+    row, its offline metrics). A recorded row is finished without its checkpoints: the record
+    (``RECORD_FILES``) is what the table reads, so a table can go on from records kept elsewhere."""
+    offline = name not in ALL_WAM_ROWS or (out / "offline.json").is_file()
+    return offline and all(closed_loop_file(out, e).is_file() for e in envs)
+
+
+# A row's record: what the table reads of a finished row (a few kB; the checkpoints are not needed).
+RECORD_FILES = ("closed_loop*.json", "offline.json", "train_time.json", "loss.csv")
+
+
+def copy_records(out: Path, names: list[str], dest: Path) -> None:
+    """Each finished row's record files from OUT/<row>/ to DEST/<row>/."""
+    import shutil
+
+    for name in names:
+        (dest / name).mkdir(parents=True, exist_ok=True)
+        for pattern in RECORD_FILES:
+            for f in (out / name).glob(pattern):
+                shutil.copy2(f, dest / name / f.name)
+
+
 def table(rows: list[dict[str, Any]]) -> str:
     """One line per row and env (an env column when the rows were evaluated in several)."""
     several = len({r.get("env") for r in rows}) > 1
@@ -494,8 +524,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out / name
         batch = wam_train.batch_size if name in ALL_WAM_ROWS else args.lerobot_batch_size
         steps = math.ceil(samples / batch)
-        if args.report:
-            if not all(closed_loop_file(out, e).is_file() for e in envs):
+        if args.report or recorded(out, name, envs):
+            if not recorded(out, name, envs):
                 pending.append(name)
                 continue
             model = out  # finished: evaluate_row reads its closed_loop files, nothing is loaded
@@ -526,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
             where = f" in {env_id}" if len(envs) > 1 else ""
             print(f"[{name}] success{where} {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
     text = table(results) if results else "(no row finished yet)"
+    if args.records:
+        copy_records(args.out, sorted({r["row"] for r in results}), args.records)
     if args.report:
         print(text + (f"\n\nnot finished: {', '.join(pending)}" if pending else ""))
         return 0

@@ -77,6 +77,17 @@ def test_a_row_trains_evaluates_and_a_rerun_skips_it(
     assert "| prowam |" in printed and printed.rstrip().endswith("not finished: joint")
     assert not (out / "joint").exists() and (out / "prowam" / "closed_loop.json").stat().st_mtime_ns == stamp
     assert closed_loop_table.main([*args[:5], "--rows", "bogus"]) == 2
+    # --records keeps the finished rows' results without checkpoints; a table holding them goes on
+    records = tmp_path / "records"
+    assert closed_loop_table.main([*args, "--report", "--records", str(records)]) == 0
+    kept = sorted(f.name for f in (records / "prowam").iterdir())
+    assert kept == ["closed_loop.json", "loss.csv", "offline.json", "train_time.json"]
+    capsys.readouterr()
+    elsewhere = [*args]
+    elsewhere[elsewhere.index("--out") + 1] = str(records)
+    assert closed_loop_table.main(elsewhere) == 0
+    printed = capsys.readouterr().out
+    assert "training" not in printed and "| prowam |" in printed and not (records / "prowam" / "run").exists()
     # the image-swap probe reads the same run: one line per pair, then the mean
     import image_swap_probe
 
