@@ -258,5 +258,5 @@ def _analysis(args: argparse.Namespace) -> int:
                       f"{r['future_mass_without']:.3f} without (d_t {r['gate']:.2f}); {r['png']}")  # fmt: skip
     except (analysis.AnalysisError, EnvSetupError, EnvError) as err:
         return fail(str(err))
-    print(f"wrote {Path(m['out']) / 'analysis.json'}")
+    print(f"wrote {Path(m['out']) / 'analysis.json'}" + (f" and {m['png']}" if "png" in m else ""))
     return EXIT_OK

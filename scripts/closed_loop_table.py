@@ -430,15 +430,16 @@ def recorded(out: Path, name: str, envs: list[str]) -> bool:
 RECORD_FILES = ("closed_loop*.json", "offline.json", "train_time.json", "loss.csv")
 
 
-def copy_records(out: Path, names: list[str], dest: Path) -> None:
-    """Each finished row's record files from OUT/<row>/ to DEST/<row>/."""
+def copy_records(row_dir: Path, dest: Path) -> None:
+    """A finished row's record files from its folder to ``dest`` (nothing to do if they are the same)."""
     import shutil
 
-    for name in names:
-        (dest / name).mkdir(parents=True, exist_ok=True)
-        for pattern in RECORD_FILES:
-            for f in (out / name).glob(pattern):
-                shutil.copy2(f, dest / name / f.name)
+    if row_dir.resolve() == dest.resolve():
+        return
+    dest.mkdir(parents=True, exist_ok=True)
+    for pattern in RECORD_FILES:
+        for f in row_dir.glob(pattern):
+            shutil.copy2(f, dest / f.name)
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -555,9 +556,9 @@ def main(argv: list[str] | None = None) -> int:
             )  # fmt: skip
             where = f" in {env_id}" if len(envs) > 1 else ""
             print(f"[{name}] success{where} {result['success_rate']:.2f} {result['stage_completion']}", flush=True)
+        if args.records:  # as each row finishes, so a table stopped later keeps what it finished
+            copy_records(out, args.records / name)
     text = table(results) if results else "(no row finished yet)"
-    if args.records:
-        copy_records(args.out, sorted({r["row"] for r in results}), args.records)
     if args.report:
         print(text + (f"\n\nnot finished: {', '.join(pending)}" if pending else ""))
         return 0

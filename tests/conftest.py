@@ -27,6 +27,16 @@ def sample_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A gate- and prefix-labeled copy of the sample and a tiny stage-1 run on it, shared by every test of
+    stage 2, the LeRobot plugin and the tables. Read-only: write runs beside it (``root.parent / NAME``,
+    a name of your own) or under ``tmp_path``."""
+    from wam_helpers import tiny_stage1
+
+    return tiny_stage1(sample_dataset, tmp_path_factory.mktemp("stage1"))
+
+
 @pytest.fixture
 def dataset_copy(sample_dataset: Path, tmp_path: Path) -> Path:
     """A private copy of the sample dataset."""

@@ -1,13 +1,14 @@
 """The paper's analyses of a stage-2 run ("Does imagination help"), as ``prowam eval --analysis NAME``.
 
 - ``failure-stages`` (closed loop): the failed rollouts counted by the task stage where they
-  failed (the first of grasp / transport / place not completed).
+  failed (the first of grasp / transport / place not completed), drawn in ``failure_stages.png``.
 - ``future-perturbation``: the imagined future latents the actions attend to are replaced, one
   horizon group at a time, by Gaussian noise of the latents' per-channel std (before every Euler
   step). Groups by future latent frame: near = the first, long = the last, mid = those between
   (with the default 2 future frames: near and long). Reported offline as the action error by
   horizon step, overall and by progress stage (0: before the first gripper anchor, 1: between the
-  first and the second, 2: after), and in closed loop (with ``--env``) as the drop in S_k.
+  first and the second, 2: after), and in closed loop (with ``--env``) as the drop in S_k;
+  ``future_perturbation.png`` draws both.
 - ``attention``: the attention of the action queries over the future keys, with and without
   HPIM's modulation, averaged over layers and heads, on a transit frame (gate label y = 1) and a
   contact frame (y = 0, inside an interaction; y = 1 - c) of a held-out episode, as PNGs.
@@ -156,7 +157,76 @@ def future_perturbation(
         result["offline"][name]["l1_increase"] = result["offline"][name]["l1"] - base
     if env is not None:
         result["closed_loop"] = _closed_loop_groups(run, env, episodes, seed, groups, wam.tokens_per_frame, std)
-    return _write(result, out or Path(run) / "analysis" / "future-perturbation")
+    out = Path(out or Path(run) / "analysis" / "future-perturbation")
+    result["png"] = str(plot_future_perturbation(out / "future_perturbation.png", result))
+    return _write(result, out)
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _grouped_bars(ax: Any, series: dict[str, list[float]], labels: list[str]) -> None:
+    """One bar per (label, series), the series side by side within each label."""
+    width = 0.8 / max(len(series), 1)
+    x = np.arange(len(labels))
+    for i, (name, values) in enumerate(series.items()):
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, values, width, label=name)
+    ax.set_xticks(x, labels)
+
+
+def plot_future_perturbation(path: Path, result: dict[str, Any]) -> Path:
+    """Action L1 by horizon step and by progress stage for each perturbation; S_k too with a closed loop."""
+    plt = _pyplot()
+    offline = result["offline"]
+    closed = result.get("closed_loop")
+    fig, axes = plt.subplots(1, 3 if closed else 2, figsize=(14 if closed else 10, 4))
+    for name, r in offline.items():
+        steps = np.arange(1, len(r["l1_by_step"]) + 1)
+        axes[0].plot(steps, r["l1_by_step"], marker="o", ms=3, label=f"futures {name}")
+    axes[0].set_xlabel("chunk step")
+    axes[0].set_ylabel("held-out action L1")
+    axes[0].legend()
+    stages = sorted({k for r in offline.values() for k in r["l1_by_stage"]}, key=int)
+    _grouped_bars(axes[1], {n: [r["l1_by_stage"].get(k, np.nan) for k in stages] for n, r in offline.items()},
+                  [f"stage {k}" for k in stages])  # fmt: skip
+    axes[1].set_ylabel("held-out action L1")
+    axes[1].set_title("by progress stage (gripper anchors begun)")
+    if closed:
+        names = list(next(iter(closed.values()))["stage_completion"])
+        _grouped_bars(axes[2], {n: [r["stage_completion"][k] for k in names] for n, r in closed.items()}, names)
+        axes[2].set_ylim(0.0, 1.05)
+        axes[2].set_ylabel("cumulative stage completion")
+        axes[2].set_title("closed loop")
+        axes[2].legend()
+    fig.suptitle("future latents replaced by noise, one horizon group at a time")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_failure_stages(path: Path, result: dict[str, Any]) -> Path:
+    """The rollouts that succeeded and the failed ones by the stage where they failed."""
+    plt = _pyplot()
+    counts = result["failure_stages"]
+    labels = ["success", *(f"failed at {k}" for k in counts)]
+    values = [round(result["episodes"] * result["success_rate"]), *counts.values()]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.bar(labels, values, color=["tab:green", *["tab:red"] * len(counts)])
+    ax.set_ylabel("rollouts")
+    ax.set_title(f"{result['episodes']} rollouts in {result['env']}")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def _closed_loop_groups(
@@ -193,6 +263,7 @@ def failure_stage_analysis(
         "failure_stages": failure_stages(m["per_episode"], m["stage_names"]),
         "stage_names": m["stage_names"],
     }
+    result["png"] = str(plot_failure_stages(Path(m["out"]) / "failure_stages.png", result))
     return _write(result, Path(m["out"]))
 
 
@@ -202,11 +273,7 @@ def attention_analysis(
 ) -> dict[str, Any]:
     """Action-query -> future-key attention with and without HPIM's modulation, on a transit and a contact
     frame of a held-out episode (``episode``, default the first held-out one): PNGs and their numbers."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     config, model, _ = load_wam_run(run)
     wam = _small(model)
     if wam.hpim is None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from lerobot_helpers import lerobot_eval
-from wam_helpers import TINY_W, tiny_stage1
+from wam_helpers import TINY_W
 
 from prowam_cli.main import main
 from prowam_model.wam.runs import load_wam_run
@@ -20,12 +20,12 @@ pytestmark = pytest.mark.filterwarnings("ignore:CUDA is not available:UserWarnin
 
 
 @pytest.fixture(scope="module")
-def exported(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def exported(stage1: tuple[Path, Path]) -> tuple[Path, Path]:
     """(a tiny stage-2 run, its export by the CLI)."""
-    root, progress = tiny_stage1(sample_dataset, tmp_path_factory.mktemp("export"))
-    run = root.parent / "wam"
+    root, progress = stage1
+    run = root.parent / "export_wam"
     train_wam(root, run, progress, TINY_W, WAMTrainConfig(steps=2, batch_size=4, warmup_steps=0, checkpoint_every=2))
-    out = root.parent / "wam_lerobot"
+    out = root.parent / "export_wam_lerobot"
     assert main(["export", str(run), "--out", str(out)]) == 0
     return run, out
 

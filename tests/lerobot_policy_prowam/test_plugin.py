@@ -16,7 +16,7 @@ import pytest
 import torch
 from lerobot_helpers import lerobot_eval
 from torch.utils.data import default_collate
-from wam_helpers import TINY_W, tiny_stage1
+from wam_helpers import TINY_W
 
 from prowam_cli.main import main
 from prowam_model.wam.hpim import HPIMConfig
@@ -40,12 +40,6 @@ def _changed(prefix: str, value: dict, default: dict) -> list[str]:
 
 
 TINY_W_ARGS = _changed("policy.wam", TINY_W.to_dict(), WAMConfig().to_dict())  # TINY_W on the command line
-
-
-@pytest.fixture(scope="module")
-def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A gate- and prefix-labeled copy of the sample, and a tiny stage-1 run on it (as the stage-2 tests)."""
-    return tiny_stage1(sample_dataset, tmp_path_factory.mktemp("plugin"))
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from wam_helpers import tiny_stage1
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "scripts"))
@@ -41,9 +40,21 @@ log_every = 1
 """
 
 
-def table_args(sample_dataset: Path, tmp_path: Path, rows: str, *extra: str) -> tuple[Path, Path, Path, list[str]]:
+def short_env() -> str:
+    """The sample task cut at 3 steps (another env id, other outcomes): rollouts for tests that need one."""
+    import gymnasium as gym
+
+    from prowam_env import PickPlaceConfig
+
+    short = "prowam_test/PickPlaceShort-v0"
+    if short not in gym.registry:
+        gym.register(short, entry_point="prowam_env.pick_place:PickPlaceEnv", kwargs={"config": PickPlaceConfig(3)})
+    return short
+
+
+def table_args(stage1: tuple[Path, Path], tmp_path: Path, rows: str, *extra: str) -> tuple[Path, Path, Path, list[str]]:
     """(dataset, stage-1 run, table folder, the script's arguments) for ``rows`` on a tiny stage 1 and WAM_TOML."""
-    root, progress = tiny_stage1(sample_dataset, tmp_path / "base")
+    root, progress = stage1
     config = tmp_path / "wam.toml"
     config.write_text(WAM_TOML)
     out = tmp_path / "table"
@@ -53,9 +64,9 @@ def table_args(sample_dataset: Path, tmp_path: Path, rows: str, *extra: str) -> 
 
 
 def test_a_row_trains_evaluates_and_a_rerun_skips_it(
-    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    stage1: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    root, progress, out, args = table_args(sample_dataset, tmp_path, "prowam", "--episodes", "2")
+    root, progress, out, args = table_args(stage1, tmp_path, "prowam", "--episodes", "2")
     assert closed_loop_table.main(args) == 0
     printed = capsys.readouterr().out
     assert "| prowam |" in printed and "16 (4 x 4)" in printed
@@ -97,10 +108,10 @@ def test_a_row_trains_evaluates_and_a_rerun_skips_it(
 
 
 def test_ss_dtpe_rows_train_their_own_stage_1_on_the_same_split(
-    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    stage1: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _, progress, out, args = table_args(
-        sample_dataset, tmp_path, "sem_only", "--episodes", "1", "--offline-stride", "8"
+        stage1, tmp_path, "sem_only", "--episodes", "1", "--offline-stride", "8", "--env", short_env()
     )
     assert closed_loop_table.main(args) == 0
     printed = capsys.readouterr().out
@@ -170,11 +181,11 @@ def test_a_killed_training_segment_keeps_its_time_up_to_its_last_write(tmp_path:
 
 
 def test_rows_share_one_autoencoder_fit_which_a_refit_reproduces(
-    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    stage1: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     from safetensors.torch import load_file
 
-    root, progress, out, args = table_args(sample_dataset, tmp_path, "prowam,joint", "--episodes", "1")
+    root, progress, out, args = table_args(stage1, tmp_path, "prowam,joint", "--episodes", "1", "--env", short_env())
     ae_toml = WAM_TOML.replace('latent = "pooled_pixels"', 'latent = "autoencoder"') + (
         "[model.autoencoder]\nwidth = 4\nlatent_channels = 2\ndownsample = 2\ntoken_patch = 2\nsteps = 3\n"
         "batch_size = 4\n"
@@ -192,17 +203,11 @@ def test_rows_share_one_autoencoder_fit_which_a_refit_reproduces(
 
 
 def test_rows_are_evaluated_in_every_env_given(
-    sample_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    stage1: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import gymnasium as gym
-
-    from prowam_env import PickPlaceConfig
-
-    short = "prowam_test/PickPlaceShort-v0"
-    if short not in gym.registry:  # the sample task cut at 3 steps: another env id, other outcomes
-        gym.register(short, entry_point="prowam_env.pick_place:PickPlaceEnv", kwargs={"config": PickPlaceConfig(3)})
+    short = short_env()
     _, _, out, args = table_args(
-        sample_dataset, tmp_path, "prowam", "--episodes", "1", "--env", "prowam/PickPlace-v0", "--env", short,
+        stage1, tmp_path, "prowam", "--episodes", "1", "--env", "prowam/PickPlace-v0", "--env", short,
         "--env-kwargs", '{"render_mode": "rgb_array"}',
     )  # fmt: skip
     assert closed_loop_table.main(args) == 0
@@ -218,7 +223,7 @@ def test_rows_are_evaluated_in_every_env_given(
     assert printed.count("- prowam: the full model") == 1
 
 
-def test_every_rows_stage_2_trains_with_the_recipes_options(sample_dataset: Path, tmp_path: Path) -> None:
+def test_every_rows_stage_2_trains_with_the_recipes_options(stage1: tuple[Path, Path], tmp_path: Path) -> None:
     """A row's WAM switches on top of anchors, end-effector chunks and the anchor frame (the recipe):
     a training step and a policy tick, so no row of a long table dies hours in (HPIM-only once did)."""
     import dataclasses
@@ -229,7 +234,7 @@ def test_every_rows_stage_2_trains_with_the_recipes_options(sample_dataset: Path
     from prowam_model.wam.policy import ProWAMPolicy
     from prowam_model.wam.train import WAMTrainConfig, train_wam
 
-    root, progress = tiny_stage1(sample_dataset, tmp_path / "base")
+    root, progress = stage1
     recipe = dataclasses.replace(
         TINY_W, anchors=2, anchor_width=8, camera=sample_camera(), action_space="ee", anchor_frame=True
     )

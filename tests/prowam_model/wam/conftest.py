@@ -1,21 +1,16 @@
-"""A tiny stage-1 run and a tiny stage-2 run on the labeled sample, shared by the stage-2 tests."""
+"""A tiny stage-2 run on the labeled sample's tiny stage-1 run (``stage1``, tests/conftest.py), shared by the
+stage-2 tests."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
-from wam_helpers import TINY_W, tiny_stage1
+from wam_helpers import TINY_W
 
 from prowam_model.wam.train import WAMTrainConfig, train_wam
 
 TINY_T = WAMTrainConfig(steps=60, batch_size=8, lr=3e-3, warmup_steps=0, checkpoint_every=30, log_every=1)
-
-
-@pytest.fixture(scope="session")
-def stage1(sample_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A gate- and prefix-labeled copy of the sample, and a tiny stage-1 run on it."""
-    return tiny_stage1(sample_dataset, tmp_path_factory.mktemp("wam"))
 
 
 @pytest.fixture(scope="session")

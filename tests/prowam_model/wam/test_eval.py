@@ -55,6 +55,7 @@ def test_analyses_run_from_the_cli_and_write_their_figures(
     assert len(f["offline"]["near"]["l1_by_step"]) == TINY_W.action_horizon
     assert f["offline"]["near"]["l1"] != f["offline"]["none"]["l1"]  # the noise reaches the actions
     assert set(f["closed_loop"]) == {"none", "near", "long"} and "stage_completion_drop" in f["closed_loop"]["long"]
+    assert Path(f["png"]) == out / "future_perturbation.png" and Path(f["png"]).stat().st_size > 0
     out = tmp_path / "fs"
     assert main(["eval", str(stage2), "--analysis", "failure-stages", "--out", str(out)]) == 1
     assert "give --env" in capsys.readouterr().err
@@ -62,6 +63,7 @@ def test_analyses_run_from_the_cli_and_write_their_figures(
                  "--episodes", "2", "--out", str(out)]) == 0  # fmt: skip
     s = json.loads((out / "analysis.json").read_text())
     assert sum(s["failure_stages"].values()) == round(s["episodes"] * (1 - s["success_rate"]))
+    assert Path(s["png"]) == out / "failure_stages.png" and Path(s["png"]).stat().st_size > 0
 
 
 def test_horizon_groups_and_failure_counts() -> None:
