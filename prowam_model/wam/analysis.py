@@ -200,10 +200,10 @@ def plot_future_perturbation(path: Path, result: dict[str, Any]) -> Path:
     if closed:
         names = list(next(iter(closed.values()))["stage_completion"])
         _grouped_bars(axes[2], {n: [r["stage_completion"][k] for k in names] for n, r in closed.items()}, names)
-        axes[2].set_ylim(0.0, 1.05)
+        axes[2].set_ylim(0.0, 1.25)  # room for the legend above the bars
         axes[2].set_ylabel("cumulative stage completion")
         axes[2].set_title("closed loop")
-        axes[2].legend()
+        axes[2].legend(ncol=len(closed), loc="upper center")
     fig.suptitle("future latents replaced by noise, one horizon group at a time")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -216,10 +216,11 @@ def plot_failure_stages(path: Path, result: dict[str, Any]) -> Path:
     """The rollouts that succeeded and the failed ones by the stage where they failed."""
     plt = _pyplot()
     counts = result["failure_stages"]
-    labels = ["success", *(f"failed at {k}" for k in counts)]
+    labels = ["success", *(k if k != "after all" else "after all stages" for k in counts)]
     values = [round(result["episodes"] * result["success_rate"]), *counts.values()]
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.bar(labels, values, color=["tab:green", *["tab:red"] * len(counts)])
+    ax.set_xlabel("succeeded, or failed at (the first stage not completed)")
     ax.set_ylabel("rollouts")
     ax.set_title(f"{result['episodes']} rollouts in {result['env']}")
     fig.tight_layout()
