@@ -525,8 +525,9 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out / name
         batch = wam_train.batch_size if name in ALL_WAM_ROWS else args.lerobot_batch_size
         steps = math.ceil(samples / batch)
-        if args.report or recorded(out, name, envs):
-            if not recorded(out, name, envs):
+        done = recorded(out, name, envs)
+        if args.report or done:
+            if not done:
                 pending.append(name)
                 continue
             model = out  # finished: evaluate_row reads its closed_loop files, nothing is loaded
