@@ -1,11 +1,13 @@
-"""A scripted expert for ``prowam/PickPlace-v0``: the generator's demonstration, replanned live.
+"""A scripted expert for the sample world's tasks: the generator's demonstration, replanned live.
 
-It reads the env's true scene and demonstration timing, rebuilds the generator's TCP waypoint
-schedule (:func:`prowam_env.world.plan_waypoints`), solves the generator's warm-started CLIK chain
-at its 100 Hz ticks, and at each 15 Hz call commands the joints the generator's robot has one
-control step ahead (the same linear interpolation between ticks as its camera frames) plus the
-generator's gripper command (closed from the ``grasp`` waypoint to the ``place`` waypoint). On
-the default env the robot therefore retraces the logged demonstration of the same scene.
+It reads the env's true scene and demonstration timing and rebuilds the generator's TCP waypoint
+schedule and gripper intervals (the env's ``demonstration``: :func:`prowam_env.world.plan_waypoints`
+for ``prowam/PickPlace-v0``, :func:`prowam_env.tasks.plan_task` for the multi-step tasks), solves
+the generator's warm-started CLIK chain at its 100 Hz ticks, and at each 15 Hz call commands the
+joints the generator's robot has one control step ahead (the same linear interpolation between
+ticks as its camera frames) plus the generator's gripper command (closed over each leg's
+``grasp`` to ``place`` waypoints). On the default env the robot therefore retraces the logged
+demonstration of the same scene.
 
 Its interface is the policy interface of :func:`prowam_env.rollout.rollout`: ``reset()``, then
 ``act(observation, instruction)`` returning an action chunk of shape (k, 8) whose row 0 is
@@ -20,17 +22,9 @@ import gymnasium as gym
 import numpy as np
 
 from prowam_env.errors import EnvError
+from prowam_env.multi_step import MultiStepEnv
 from prowam_env.pick_place import ACTION_DIM, PickPlaceEnv
-from prowam_env.world import (
-    DT,
-    FPS,
-    GRIPPER_CLOSE_CMD,
-    GRIPPER_OPEN_CMD,
-    Waypoint,
-    plan_waypoints,
-    solve_ik,
-    tcp_path,
-)
+from prowam_env.world import DT, FPS, GRIPPER_CLOSE_CMD, GRIPPER_OPEN_CMD, Plan, solve_ik, tcp_path
 
 TICKS_PER_STEP = 1.0 / (FPS * DT)  # 100 Hz planner ticks per 15 Hz control step
 
@@ -40,15 +34,14 @@ class ScriptedExpert:
 
     def __init__(self, env: gym.Env, duration_scale: float = 1.0) -> None:
         unwrapped = getattr(env, "unwrapped", env)
-        if not isinstance(unwrapped, PickPlaceEnv):
-            raise EnvError(f"ScriptedExpert needs a PickPlaceEnv, got {type(unwrapped).__name__}")
+        if not isinstance(unwrapped, PickPlaceEnv | MultiStepEnv):
+            raise EnvError(f"ScriptedExpert needs a PickPlaceEnv or a MultiStepEnv, got {type(unwrapped).__name__}")
         if not duration_scale > 0.0:
             raise EnvError(f"duration_scale must be > 0, got {duration_scale}")
         self.env = unwrapped
         self.duration_scale = duration_scale
         self._data = unwrapped.model.createData()  # the expert's own data, the env's model
-        self._waypoints: list[Waypoint] = []
-        self._close_tick = self._open_tick = self._end_tick = 0
+        self._plan: Plan | None = None
         self._q_ticks: list[np.ndarray] = []  # (9,) CLIK solution per 100 Hz tick, as generate.simulate()
         self._q_ref = np.zeros(7)
         self._k = 0
@@ -58,20 +51,19 @@ class ScriptedExpert:
         scene, timing = self.env.scene, self.env.timing
         if scene is None or timing is None:
             raise EnvError("ScriptedExpert.reset: reset the env first")
-        self._waypoints = plan_waypoints(self.env.model, self._data, scene, timing, self.duration_scale)
-        ticks = {w.name: w.tick for w in self._waypoints}
-        self._close_tick, self._open_tick, self._end_tick = ticks["grasp"], ticks["place"], ticks["end"]
+        self._plan = self.env.demonstration(self._data, self.duration_scale)
         self._q_ticks = []
         self._q_ref = scene.q_start.copy()
         self._k = 0
 
     def _q_at_tick(self, tick: int) -> np.ndarray:
         """The generator's joints at a 100 Hz tick (held after the last waypoint)."""
-        tick = min(tick, self._end_tick)
+        assert self._plan is not None
+        tick = min(tick, self._plan.end_tick)
         while len(self._q_ticks) <= tick:
             k = len(self._q_ticks)
             q_prev = self._q_ticks[-1] if self._q_ticks else np.concatenate([self._q_ref, [0.0, 0.0]])
-            oMdes = tcp_path(self._waypoints, k)
+            oMdes = tcp_path(self._plan.waypoints, k)
             self._q_ticks.append(solve_ik(self.env.model, self._data, oMdes, q_prev, self._q_ref))
         return self._q_ticks[tick]
 
@@ -79,14 +71,14 @@ class ScriptedExpert:
         """Action chunk (1, 8): the joints of the TCP path one step ahead, and the gripper command.
 
         The observation and instruction are not used: the expert knows the true scene."""
-        if not self._waypoints:
+        if self._plan is None:
             raise EnvError("ScriptedExpert.act: call reset() first")
         tick_now = self._k * TICKS_PER_STEP
         tick_next = (self._k + 1) * TICKS_PER_STEP
         k0 = int(np.floor(tick_next))
         a = tick_next - k0
         q_next = (1.0 - a) * self._q_at_tick(k0)[:7] + a * self._q_at_tick(k0 + 1)[:7]
-        closing = self._close_tick <= tick_now < self._open_tick
+        closing = self._plan.closed_at(tick_now)
         width = GRIPPER_CLOSE_CMD if closing else GRIPPER_OPEN_CMD
         self._k += 1
         action = np.append(q_next, width).astype(np.float32)

@@ -52,6 +52,7 @@ from prowam_env.world import (
     IMAGE_SIZE,
     PLATE_HEIGHT,
     PLATE_RADIUS,
+    Plan,
     Scene,
     Timing,
     draw_episode,
@@ -59,6 +60,7 @@ from prowam_env.world import (
     gripper_step,
     load_panda,
     make_camera,
+    plan_waypoints,
     render,
 )
 
@@ -164,6 +166,15 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     def task(self) -> str:
         """The instruction of the current episode."""
         return self._scene().instruction
+
+    def demonstration(self, data: pin.Data, duration_scale: float = 1.0) -> Plan:
+        """The generator's plan for the current scene (what :class:`~prowam_env.ScriptedExpert` retraces):
+        closed from the ``grasp`` waypoint to the ``place`` waypoint."""
+        scene = self._scene()
+        assert self.timing is not None
+        waypoints = plan_waypoints(self.model, data, scene, self.timing, duration_scale)
+        ticks = {w.name: w.tick for w in waypoints}
+        return Plan(waypoints, [(ticks["grasp"], ticks["place"])], ticks["end"])
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

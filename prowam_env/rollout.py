@@ -1,8 +1,9 @@
-"""Closed-loop evaluation of a policy on ``prowam/PickPlace-v0``.
+"""Closed-loop evaluation of a policy on ``prowam/PickPlace-v0`` or any gymnasium env.
 
 Metrics: the success rate, and the cumulative stage completion of the paper's real-world
-evaluation, ``S_k`` for k = 1..3 = the fraction of episodes that completed stages 1..k (grasp,
-transport, place): S_1 is the grasp rate, S_3 the success rate.
+evaluation, ``S_k`` for k = 1..K = the fraction of episodes that completed stages 1..k, in the
+env's order (``info["stages"]``): on ``prowam/PickPlace-v0`` grasp, transport, place (S_1 the grasp
+rate, S_3 the success rate); on the multi-step tasks the three of each leg, then rest.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class EpisodeOutcome:
     seed: int  # reset(seed=...) of this episode
     task: str  # the instruction
     success: bool
-    stages: tuple[bool, ...]  # latched grasp, transport, place
+    stages: tuple[bool, ...]  # latched stages in the env's order (grasp, transport, place on the sample task)
     steps: int  # control steps taken (15 Hz)
     first_close_error_mm: float | None = None  # TCP-to-cube distance at the first close command (env's info)
 
@@ -122,16 +123,21 @@ def rollout(
     ``policy.act(obs, instruction)[0]`` per step until termination or truncation).
 
     Any gymnasium env works: the instruction is ``env.unwrapped.task`` or ``info["task"]``;
-    ``info["stages"]`` (a dict of booleans by stage name) and ``info["is_success"]`` are read
-    when the env reports them (missing ones count as not reached)."""
+    ``info["stages"]`` (a dict of booleans by stage name, in order) and ``info["is_success"]`` are
+    read when the env reports them (missing ones count as not reached); the stage names are the
+    env's ``stages`` attribute, else those of the first reset's ``info["stages"]``, else
+    grasp / transport / place."""
     if episodes < 1:
         raise EnvError(f"episodes must be >= 1, got {episodes}")
     task_env = env.unwrapped
     action_dim = int(np.prod(env.action_space.shape))  # 8 for prowam/PickPlace-v0
     outcomes: list[EpisodeOutcome] = []
     frames: list[np.ndarray] = []
+    names: tuple[str, ...] | None = getattr(task_env, "stages", None)
     for i in tqdm(range(episodes), desc="Rollout", unit="episode", disable=not progress):
         obs, info = env.reset(seed=seed + i)
+        if names is None:
+            names = tuple(info.get("stages") or STAGES)
         task = str(getattr(task_env, "task", None) or info.get("task", ""))  # the instruction
         policy.reset()
         record = video_path is not None and i == 0
@@ -148,13 +154,14 @@ def rollout(
             done = terminated or truncated
             if record:
                 frames.append(task_env.render())
-        stages = tuple(bool(info.get("stages", {}).get(name, False)) for name in STAGES)
+        stages = tuple(bool(info.get("stages", {}).get(name, False)) for name in names)
         close_m = info.get("first_close_tcp_to_cube_m")
         close_mm = None if close_m is None else 1000.0 * float(close_m)
         outcomes.append(EpisodeOutcome(seed + i, task, bool(info.get("is_success", False)), stages, steps, close_mm))
         logger.info("episode %d (seed %d): success %s, stages %s, %d steps", i, seed + i, stages[-1], stages, steps)
     if video_path is not None:
         _write_video(Path(video_path), frames)
-    result = RolloutResult(outcomes, video_path=str(video_path) if video_path is not None else None)
+    assert names is not None
+    result = RolloutResult(outcomes, tuple(names), video_path=str(video_path) if video_path is not None else None)
     logger.info("rollout: success rate %.3f, S_k %s", result.success_rate, result.stage_completion)
     return result

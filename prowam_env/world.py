@@ -262,6 +262,20 @@ class Waypoint:
     oMtcp: pin.SE3
 
 
+@dataclass(frozen=True)
+class Plan:
+    """A demonstration: the TCP waypoints, the gripper's closed intervals [close, open) in 100 Hz
+    ticks, one per leg, and the tick of the last waypoint."""
+
+    waypoints: list[Waypoint]
+    closed: list[tuple[int, int]]
+    end_tick: int
+
+    def closed_at(self, tick: float) -> bool:
+        """Is the gripper commanded closed at ``tick``?"""
+        return any(a <= tick < b for a, b in self.closed)
+
+
 def topdown(p: np.ndarray, yaw: float) -> pin.SE3:
     """TCP placement with the gripper pointing down (z towards -z world), rotated by yaw."""
     R_down = np.diag([1.0, -1.0, -1.0])
@@ -483,6 +497,41 @@ def box_corners(oM: pin.SE3, size: float) -> np.ndarray:
 
 def render(model: pin.Model, data: pin.Data, cam: Camera, scene: Scene, q: np.ndarray, oMcube: pin.SE3) -> np.ndarray:
     """Render one RGB frame (uint8, HxWx3) of ``scene`` with the arm at ``q`` (9,) and the cube at ``oMcube``."""
+    return render_objects(model, data, cam, [(scene.plate_xy, scene.plate_color)], [(oMcube, scene.cube_color)], q)
+
+
+def support_height(
+    xy: np.ndarray, plates: Sequence[np.ndarray], cube_tops: Sequence[tuple[np.ndarray, float]]
+) -> float:
+    """Height of what a cube centred at ``xy`` rests on: the highest cube top under it (``cube_tops``:
+    (centre xy, top z) of the other cubes, a cube being under it when the centres are within half a
+    cube width), else a plate it is over, else the table (0)."""
+    under = [top for c_xy, top in cube_tops if np.linalg.norm(np.asarray(xy) - c_xy) < CUBE_SIZE / 2]
+    if under:
+        return float(max(under))
+    return PLATE_HEIGHT if any(np.linalg.norm(np.asarray(xy) - p) < PLATE_RADIUS for p in plates) else 0.0
+
+
+def dropped(oMcube: pin.SE3, plates: Sequence[np.ndarray], others: Sequence[pin.SE3]) -> pin.SE3:
+    """Where a released cube comes to rest: upright, its yaw kept, on the highest support under its
+    centre (one of the ``others`` cubes, a plate, the table)."""
+    p = oMcube.translation.copy()
+    tops = [(c.translation[:2], float(c.translation[2]) + CUBE_SIZE / 2) for c in others]
+    p[2] = support_height(p[:2], plates, tops) + CUBE_SIZE / 2
+    yaw = float(np.arctan2(oMcube.rotation[1, 0], oMcube.rotation[0, 0]))
+    return pin.SE3(pin.rpy.rpyToMatrix(0.0, 0.0, yaw), p)
+
+
+def render_objects(
+    model: pin.Model,
+    data: pin.Data,
+    cam: Camera,
+    plates: Sequence[tuple[np.ndarray, str]],
+    cubes: Sequence[tuple[pin.SE3, str]],
+    q: np.ndarray,
+) -> np.ndarray:
+    """Render one RGB frame (uint8, HxWx3): ``plates`` ((2,) centre, colour name), ``cubes`` (placement,
+    colour name) and the arm at ``q`` (9,). One plate and one cube draw exactly as :func:`render`."""
     cv = Canvas(cam)
     # Table top and its front/side faces
     x0, x1, y0, y1, th = -0.45, 0.95, -0.65, 0.65, 0.04
@@ -492,36 +541,43 @@ def render(model: pin.Model, data: pin.Data, cam: Camera, scene: Scene, q: np.nd
     side = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y0, -th], [x0, y0, -th]], float)
     cv.polygon_now(front, _scale(TABLE_RGB, 0.7))
     cv.polygon_now(side, _scale(TABLE_RGB, 0.55))
-    # Plate: darker rim (cylinder side) then the top ellipse, in the plate colour
+    # Plates: darker rim (cylinder side) then the top ellipse, in the plate colour
     ang = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
-    circ = np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)]) * PLATE_RADIUS
-    circ[:, :2] += scene.plate_xy
-    plate_rgb = PALETTE[scene.plate_color]
-    cv.polygon_now(circ + [0, 0, 0.0005], _scale(plate_rgb, 0.6))
-    cv.polygon_now(circ + [0, 0, PLATE_HEIGHT], plate_rgb)
-    rim = circ * [0.8, 0.8, 1] + [*(0.2 * scene.plate_xy), PLATE_HEIGHT + 0.0005]
-    cv.polygon_now(rim, _scale(plate_rgb, 0.88))
-    # Cube shadow on the table (when lifted) for depth perception
-    corners = box_corners(oMcube, CUBE_SIZE)
-    on_plate = np.linalg.norm(oMcube.translation[:2] - scene.plate_xy) < PLATE_RADIUS
-    support = PLATE_HEIGHT if on_plate else 0.0
-    if oMcube.translation[2] > support + CUBE_SIZE / 2 + 0.003:
-        foot = corners[:4].copy()
-        foot[:, 2] = support + 0.0008
+    for plate_xy, plate_color in plates:
+        circ = np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)]) * PLATE_RADIUS
+        circ[:, :2] += plate_xy
+        plate_rgb = PALETTE[plate_color]
+        cv.polygon_now(circ + [0, 0, 0.0005], _scale(plate_rgb, 0.6))
+        cv.polygon_now(circ + [0, 0, PLATE_HEIGHT], plate_rgb)
+        rim = circ * [0.8, 0.8, 1] + [*(0.2 * np.asarray(plate_xy)), PLATE_HEIGHT + 0.0005]
+        cv.polygon_now(rim, _scale(plate_rgb, 0.88))
+    plate_centres = [np.asarray(xy) for xy, _ in plates]
+    # Cube shadows on the plate or table (when lifted off its support) for depth perception
+    for i, (oMcube, _) in enumerate(cubes):
+        p = oMcube.translation
+        others = [(c.translation[:2], float(c.translation[2]) + CUBE_SIZE / 2) for j, (c, _) in enumerate(cubes)
+                  if j != i and c.translation[2] < p[2]]  # fmt: skip
+        if p[2] <= support_height(p[:2], plate_centres, others) + CUBE_SIZE / 2 + 0.003:
+            continue
+        over = [k for k, c in enumerate(plate_centres) if np.linalg.norm(p[:2] - c) < PLATE_RADIUS]
+        foot = box_corners(oMcube, CUBE_SIZE)[:4].copy()
+        foot[:, 2] = (PLATE_HEIGHT if over else 0.0) + 0.0008
         foot = foot[[0, 1, 3, 2]]
-        shadow_base = plate_rgb if on_plate else TABLE_RGB
+        shadow_base = PALETTE[plates[over[0]][1]] if over else TABLE_RGB
         cv.polygon_now(foot, _scale(shadow_base, 0.65))
-    # Cube: visible faces, shaded in the cube colour
-    cube_rgb = PALETTE[scene.cube_color]
+    # Cubes: visible faces, shaded in the cube colour
     faces = [[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4], [1, 3, 7, 5]]
     cam_pos = cam.oMc.translation
-    for f in faces:
-        pts = corners[f]
-        centre = pts.mean(axis=0)
-        normal = centre - oMcube.translation
-        normal /= np.linalg.norm(normal)
-        if normal @ (cam_pos - centre) > 0:
-            cv.polygon(pts, _shade(cube_rgb, normal))
+    for oMcube, cube_color in cubes:
+        corners = box_corners(oMcube, CUBE_SIZE)
+        cube_rgb = PALETTE[cube_color]
+        for f in faces:
+            pts = corners[f]
+            centre = pts.mean(axis=0)
+            normal = centre - oMcube.translation
+            normal /= np.linalg.norm(normal)
+            if normal @ (cam_pos - centre) > 0:
+                cv.polygon(pts, _shade(cube_rgb, normal))
     # Arm: thick segments between joint frames (oMi), hand bar and the two fingers
     pin.forwardKinematics(model, data, q)
     pin.updateFramePlacements(model, data)

@@ -11,9 +11,15 @@ The world (robot, scene distribution, planner pieces, camera and renderer) lives
 :mod:`prowam_env.world`, shared with the gymnasium environment ``prowam/PickPlace-v0``; this
 script adds the episode timeline, the ROS messages and the ground truth.
 
+The multi-step tasks of :mod:`prowam_env.tasks` (``--task roundtrip``: there and back between two
+plates; ``--task stack``: two cubes onto one plate in order) are written the same way, on demand
+(nothing of them is committed), with their own ground truth (every gripper event, the stages of
+each leg); ``sample_data/mapping.toml`` ingests them unchanged (same topics).
+
 Usage::
 
     python sample_data/generate.py [--out sample_data] [--episodes 40] [--seed 0]
+    python sample_data/generate.py --task roundtrip --episodes 40 --out runs/roundtrip/logs --formats mcap
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import numpy as np
 import pinocchio as pin
 
 from prowam_data.readers.logwriter import LogMessage, f64_array, header, write_log
+from prowam_env.tasks import TASKS, TaskScene, draw_task_episode, plan_task
 from prowam_env.world import (
     ARM_JOINTS,
     CAMERA_FRAME_ID,
@@ -51,15 +58,18 @@ from prowam_env.world import (
     TICK_NS,
     URDF_RELPATH,
     Camera,
+    Plan,
     Scene,
     Waypoint,
     draw_episode,
+    dropped,
     fk_tcp,
     gripper_step,
     load_panda,
     make_camera,
     plan_waypoints,
     render,
+    render_objects,
     solve_ik,
     tcp_path,
 )
@@ -139,6 +149,15 @@ class Episode:
     @property
     def duration_ns(self) -> int:
         return self.n_ticks * TICK_NS
+
+    def closed(self, tick: int) -> bool:
+        """Is the gripper commanded closed at ``tick``?"""
+        return self.close_tick <= tick < self.open_tick
+
+    def frame(self, model: pin.Model, data: pin.Data, cam: Camera, t_rel_ns: int) -> np.ndarray:
+        """The camera image at ``t_rel_ns`` after the start."""
+        q, oMcube = state_at(model, data, self, t_rel_ns)
+        return render(model, data, cam, self.scene, q, oMcube)
 
 
 def plan_episode(model: pin.Model, data: pin.Data, index: int, seed: int, duration_scale: float = 1.0) -> Episode:
@@ -232,6 +251,206 @@ def state_at(model: pin.Model, data: pin.Data, ep: Episode, t_rel_ns: int) -> tu
 
 
 # ---------------------------------------------------------------------------------------------
+# Multi-step tasks (prowam_env.tasks): the same timeline with several legs and cubes
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TaskEpisode:
+    """One episode of a multi-step task: its scene, plan and, after :func:`simulate_task`, the joints
+    per 100 Hz tick and every cube's track (rigidly held from contact to the leg's open command)."""
+
+    index: int
+    name: str
+    scene: TaskScene
+    plan: Plan
+    stages: list[tuple[str, int, int]]  # (stage, start tick, end tick)
+    n_ticks: int
+    start_t_ns: int
+    q: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))
+    tcp_des: list[pin.SE3] = field(default_factory=list)
+    attach_ticks: list[int] = field(default_factory=list)  # per leg
+    tcp_M_cube: list[pin.SE3] = field(default_factory=list)  # per leg
+    cube_rest: list[list[tuple[int, pin.SE3]]] = field(default_factory=list)  # per cube: (from tick, pose at rest)
+    fk_max_err: float = 0.0
+
+    @property
+    def instruction(self) -> str:
+        return self.scene.instruction
+
+    @property
+    def duration_ns(self) -> int:
+        return self.n_ticks * TICK_NS
+
+    def closed(self, tick: int) -> bool:
+        return self.plan.closed_at(tick)
+
+    def cube_poses(self, model: pin.Model, data: pin.Data, x: float, q: np.ndarray) -> list[pin.SE3]:
+        """Every cube's placement at (fractional) tick ``x`` with the arm at ``q``."""
+        poses = []
+        for c in range(len(self.scene.cube_colors)):
+            pose = self.cube_rest[c][0][1]
+            for tick, rest in self.cube_rest[c]:
+                if x >= tick:
+                    pose = rest
+            for leg, (attach, (_, open_tick)) in enumerate(zip(self.attach_ticks, self.plan.closed, strict=True)):
+                if self.scene.legs[leg].cube == c and attach <= x < open_tick:
+                    pose = fk_tcp(model, data, q) * self.tcp_M_cube[leg]
+            poses.append(pose)
+        return poses
+
+    def frame(self, model: pin.Model, data: pin.Data, cam: Camera, t_rel_ns: int) -> np.ndarray:
+        x = t_rel_ns / TICK_NS
+        k0 = min(int(np.floor(x)), self.n_ticks)
+        k1 = min(k0 + 1, self.n_ticks)
+        q = (1.0 - (x - k0)) * self.q[k0] + (x - k0) * self.q[k1]
+        plates = list(zip(self.scene.plate_xy, self.scene.plate_colors, strict=True))
+        cubes = list(zip(self.cube_poses(model, data, x, q), self.scene.cube_colors, strict=True))
+        return render_objects(model, data, cam, plates, cubes, q)
+
+
+def plan_task_episode(
+    model: pin.Model, data: pin.Data, task: str, index: int, seed: int, duration_scale: float = 1.0
+) -> TaskEpisode:
+    """Draw the scene of ``task``'s episode ``index`` and plan all its legs; stages per leg k:
+    approach_k (leg start to the close command), grasp_k, transport_k, place_k, retreat_k; then rest."""
+    scene, timing = draw_task_episode(task, seed, index)
+    plan = plan_task(model, data, scene, timing, duration_scale)
+    wp = {w.name: w.tick for w in plan.waypoints}
+    stages: list[tuple[str, int, int]] = []
+    start = 0
+    for k in range(1, len(scene.legs) + 1):
+        marks = [start, wp[f"grasp_{k}"], wp[f"closed_{k}"], wp[f"above_{k}"], wp[f"released_{k}"], wp[f"retreat_{k}"]]
+        for name, a, b in zip(
+            ("approach", "grasp", "transport", "place", "retreat"), marks[:-1], marks[1:], strict=True
+        ):
+            stages.append((f"{name}_{k}", a, b))
+        start = marks[-1]
+    stages.append(("rest", start, plan.end_tick))
+    return TaskEpisode(index, f"episode_{index:03d}", scene, plan, stages, plan.end_tick,
+                       EPOCH_BASE_NS + index * EPISODE_SPACING_NS)  # fmt: skip
+
+
+def simulate_task(model: pin.Model, data: pin.Data, ep: TaskEpisode) -> None:
+    """IK along the TCP path, gripper dynamics, each leg's cube attached at contact and dropped onto
+    its target at the open command; checks FK < 1 mm and every place within 1 cm of its target."""
+    n = ep.n_ticks + 1
+    q = np.zeros((n, 9))
+    q_arm = np.concatenate([ep.scene.q_start, [0.0, 0.0]])
+    width = GRIPPER_MAX_WIDTH
+    fid = model.getFrameId(EE_FRAME)
+    max_err = 0.0
+    attach = [-1] * len(ep.scene.legs)
+    for k in range(n):
+        if k > 0:
+            closing = ep.closed(k - 1)
+            width = gripper_step(width, GRIPPER_CLOSE_CMD if closing else GRIPPER_OPEN_CMD, DT,
+                                 min_width=CUBE_SIZE if closing else 0.0)  # fmt: skip
+            for leg, (close_tick, _) in enumerate(ep.plan.closed):
+                if abs(width - CUBE_SIZE) < 1e-9 and attach[leg] < 0 and close_tick <= k - 1 and closing:
+                    attach[leg] = k
+        oMdes = tcp_path(ep.plan.waypoints, k)
+        q_arm = solve_ik(model, data, oMdes, q_arm, ep.scene.q_start)
+        q_arm[7:] = width / 2
+        q[k] = q_arm
+        pin.framesForwardKinematics(model, data, q[k])
+        err = float(np.linalg.norm(data.oMf[fid].translation - oMdes.translation))
+        rot_err = float(np.linalg.norm(pin.log3(data.oMf[fid].rotation.T @ oMdes.rotation)))
+        if err >= 1e-3 or rot_err >= 1e-2:
+            raise RuntimeError(
+                f"{ep.name}: IK failed at tick {k}: position error {err:.2e} m, rotation error {rot_err:.2e} rad"
+            )
+        max_err = max(max_err, err)
+        ep.tcp_des.append(oMdes)
+    if np.any(q[:, :7] < model.lowerPositionLimit[:7]) or np.any(q[:, :7] > model.upperPositionLimit[:7]):
+        raise RuntimeError(f"{ep.name}: joint limits violated")
+    ep.q, ep.fk_max_err, ep.attach_ticks = q, max_err, attach
+    # Cube tracks: rest, held from contact, dropped at the open command onto the support below
+    poses = ep.scene.cube_poses()
+    ep.cube_rest = [[(0, pose)] for pose in poses]
+    wp = {w.name: w.tick for w in ep.plan.waypoints}
+    for leg_i, (leg, (_, open_tick)) in enumerate(zip(ep.scene.legs, ep.plan.closed, strict=True)):
+        if attach[leg_i] < 0 or attach[leg_i] >= wp[f"closed_{leg_i + 1}"]:
+            raise RuntimeError(f"{ep.name}: gripper did not close on cube {leg.cube} before lift {leg_i + 1}")
+        tcp_M_cube = fk_tcp(model, data, q[attach[leg_i]]).actInv(poses[leg.cube])
+        ep.tcp_M_cube.append(tcp_M_cube)
+        held = fk_tcp(model, data, q[open_tick]) * tcp_M_cube
+        others = [c for j, c in enumerate(poses) if j != leg.cube]
+        poses[leg.cube] = dropped(held, list(ep.scene.plate_xy), others)
+        p = poses[leg.cube].translation
+        ep.cube_rest[leg.cube].append((open_tick, poses[leg.cube]))
+        if leg.onto_cube:
+            target = poses[leg.target].translation[:2]
+            expected_z = float(poses[leg.target].translation[2]) + CUBE_SIZE
+        else:
+            target, expected_z = ep.scene.plate_xy[leg.target], PLATE_HEIGHT + CUBE_SIZE / 2
+        if np.linalg.norm(p[:2] - target) > 0.01 or abs(p[2] - expected_z) > 1e-9:
+            raise RuntimeError(f"{ep.name}: leg {leg_i + 1} did not place cube {leg.cube} on its target")
+
+
+def task_ground_truth(ep: TaskEpisode, recs: list[LogMessage], events: dict[str, Any]) -> dict:
+    """The ground truth of a multi-step episode: objects, legs, gripper events, stages, waypoints."""
+    t0 = ep.start_t_ns
+    counts: dict[str, int] = {topic: 0 for topic, _ in TOPICS}
+    for r in recs:
+        counts[r.topic] += 1
+    finals = [track[-1][1].translation for track in ep.cube_rest]
+    return {
+        "name": ep.name,
+        "index": ep.index,
+        "task": ep.scene.task,
+        "instruction": ep.instruction,
+        "cubes": [
+            {
+                "color": c,
+                "color_rgb": list(PALETTE[c]),
+                "position": _r(pose.translation),
+                "yaw": _r(float(yaw)),
+                "final_position": _r(final),
+            }
+            for c, pose, yaw, final in zip(
+                ep.scene.cube_colors, ep.scene.cube_poses(), ep.scene.cube_yaw, finals, strict=True
+            )
+        ],  # fmt: skip
+        "plates": [
+            {"color": c, "color_rgb": list(PALETTE[c]), "position": _r([*xy, PLATE_HEIGHT])}
+            for c, xy in zip(ep.scene.plate_colors, ep.scene.plate_xy, strict=True)
+        ],
+        "legs": ep.scene.to_dict()["legs"],
+        "cube_size_m": CUBE_SIZE,
+        "plate_radius_m": PLATE_RADIUS,
+        "plate_height_m": PLATE_HEIGHT,
+        "duration_s": _r(ep.duration_ns * 1e-9),
+        "start_t_ns": t0,
+        "end_t_ns": t0 + ep.duration_ns,
+        "gripper_events": [
+            {
+                "event": event,
+                "command_width_m": GRIPPER_CLOSE_CMD if event == "close" else GRIPPER_OPEN_CMD,
+                "stamp_t_s": _r(tick * DT),
+                "t_ns": rx,
+                "t_s": _r((rx - t0) * 1e-9, 9),
+            }
+            for event, tick, rx in events["transitions"]
+        ],
+        "grasp_contact_t_s": [_r(k * DT) for k in ep.attach_ticks],
+        "stages": [{"stage": s, "start_s": _r(a * DT), "end_s": _r(b * DT)} for s, a, b in ep.stages],
+        "tcp_waypoints": [
+            {
+                "name": w.name,
+                "t_s": _r(w.tick * DT),
+                "position": _r(w.oMtcp.translation),
+                "quaternion_xyzw": _r(pin.Quaternion(w.oMtcp.rotation).coeffs()),
+            }
+            for w in ep.plan.waypoints
+        ],
+        "q_start": _r(ep.scene.q_start),
+        "fk_max_error_m": float(f"{ep.fk_max_err:.3e}"),
+        "message_counts": counts,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
 # Image encoding (the renderer is prowam_env.world.render)
 # ---------------------------------------------------------------------------------------------
 
@@ -249,9 +468,10 @@ def encode_jpeg(rgb: np.ndarray) -> bytes:
 
 
 def build_records(
-    model: pin.Model, data: pin.Data, cam: Camera, ep: Episode, seed: int
+    model: pin.Model, data: pin.Data, cam: Camera, ep: Episode | TaskEpisode, seed: int
 ) -> tuple[list[LogMessage], dict[str, Any]]:
-    """All messages of an episode, sorted by receive time, and the gripper event times."""
+    """All messages of an episode, sorted by receive time, and the gripper event times: the first
+    close and the first open after it, and (``transitions``) every change of the command."""
     t0 = ep.start_t_ns
     end = ep.duration_ns
     jitter = {
@@ -278,26 +498,28 @@ def build_records(
     for k in range(0, ep.n_ticks + 1, JOINT_EVERY):
         stamp = t0 + k * TICK_NS
         rx = stamp + int(jitter["/joint_command"].integers(0, 1_000_001))
-        width = GRIPPER_CLOSE_CMD if ep.close_tick <= k < ep.open_tick else GRIPPER_OPEN_CMD
+        width = GRIPPER_CLOSE_CMD if ep.closed(k) else GRIPPER_OPEN_CMD
         target = [*ep.q[min(k + 1, ep.n_ticks), :7], width]
         recs.append(LogMessage(rx, "/joint_command", f64_array(target), k // JOINT_EVERY))
     # Gripper command: 10 Hz, commanded width
     close_rx: list[int] = []
     open_rx: list[int] = []
+    transitions: list[tuple[str, int, int]] = []  # (close | open, stamp tick, receive time)
     step = GRIPPER_PERIOD_NS // TICK_NS
     for j, k in enumerate(range(0, ep.n_ticks + 1, step)):
         stamp = t0 + k * TICK_NS
         rx = stamp + int(jitter["/gripper/command"].integers(0, 1_000_001))
-        closed = ep.close_tick <= k < ep.open_tick
+        closed = ep.closed(k)
         width = GRIPPER_CLOSE_CMD if closed else GRIPPER_OPEN_CMD
+        if k > 0 and closed != ep.closed(k - step):
+            transitions.append(("close" if closed else "open", k, rx))
         (close_rx if closed else open_rx).append(rx)
         recs.append(LogMessage(rx, "/gripper/command", f64_array([width]), j))
     # Camera: 15 Hz exposures, 25-35 ms transport latency
     cam_topic = "/camera/color/image_raw/compressed"
     j = 0
     while (t_rel := j * 10**9 // CAMERA_RATE_HZ) <= end:
-        q, oMcube = state_at(model, data, ep, t_rel)
-        jpeg = encode_jpeg(render(model, data, cam, ep.scene, q, oMcube))
+        jpeg = encode_jpeg(ep.frame(model, data, cam, t_rel))
         rx = t0 + t_rel + int(jitter[cam_topic].integers(25_000_000, 35_000_001))
         msg = {"header": header(t0 + t_rel, CAMERA_FRAME_ID), "format": "jpeg", "data": jpeg}
         recs.append(LogMessage(rx, cam_topic, msg, j))
@@ -311,7 +533,7 @@ def build_records(
     order = {topic: i for i, (topic, _) in enumerate(TOPICS)}
     recs.sort(key=lambda r: (r.t_ns, order[r.topic], r.seq))
     first_open_after = [t for t in open_rx if t > close_rx[0]]
-    events = {"close_rx": close_rx[0], "open_rx": first_open_after[0]}
+    events: dict[str, Any] = {"close_rx": close_rx[0], "open_rx": first_open_after[0], "transitions": transitions}
     return recs, events
 
 
@@ -420,27 +642,40 @@ def generate(
     duration_scale: float = 1.0,
     verbose: bool = False,
     formats: Sequence[str] = FORMATS,
+    task: str = "pickplace",
 ) -> dict[str, Any]:
-    """Generate all episodes into ``out`` in ``formats``; returns the ground-truth dict (also written)."""
+    """Generate all episodes of ``task`` (``pickplace``, the committed sample, or one of
+    ``prowam_env.tasks.TASKS``) into ``out`` in ``formats``; returns the ground-truth dict (also written)."""
     out = Path(out)
     unknown = sorted(set(formats) - set(FORMATS))
     if unknown or not formats:
         raise ValueError(f"formats must be a non-empty subset of {FORMATS}, got {list(formats)}")
+    if task not in ("pickplace", *TASKS):
+        raise ValueError(f"task must be one of {['pickplace', *TASKS]}, got {task!r}")
     clean_outputs(out, formats)
     model, data = load_panda()
     cam = make_camera()
     gt_episodes = []
     for i in range(episodes):
         # Plan, solve IK, render and write one episode
-        ep = plan_episode(model, data, i, seed, duration_scale)
-        simulate(model, data, ep)
+        ep: Episode | TaskEpisode
+        if task == "pickplace":
+            ep = plan_episode(model, data, i, seed, duration_scale)
+            simulate(model, data, ep)
+        else:
+            ep = plan_task_episode(model, data, task, i, seed, duration_scale)
+            simulate_task(model, data, ep)
         recs, events = build_records(model, data, cam, ep, seed)
         write_episode(out, ep, recs, formats)
-        gt_episodes.append(episode_ground_truth(ep, recs, events))
+        if isinstance(ep, Episode):
+            gt_episodes.append(episode_ground_truth(ep, recs, events))
+        else:
+            gt_episodes.append(task_ground_truth(ep, recs, events))
         if verbose:
             print(f"{ep.name}: {ep.duration_ns * 1e-9:.1f} s, {ep.instruction!r}, FK max error {ep.fk_max_err:.2e} m")
     gt = {
         "generator": "sample_data/generate.py",
+        **({"task": task} if task != "pickplace" else {}),  # the committed sample's file predates tasks
         "seed": seed,
         "duration_scale": duration_scale,
         "epoch_base_ns": EPOCH_BASE_NS,
@@ -469,6 +704,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
     parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument(
+        "--task",
+        choices=("pickplace", *TASKS),
+        default="pickplace",
+        help="pickplace (the committed sample), or a multi-step task: roundtrip (prowam/RoundTrip-v0), "
+        "stack (prowam/Stack-v0)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--duration-scale",
@@ -485,7 +727,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     formats = [f for f in args.formats.split(",") if f]
     if sorted(set(formats) - set(FORMATS)) or not formats:
         parser.error(f"--formats must be a non-empty subset of {','.join(FORMATS)}, got {args.formats!r}")
-    generate(args.out, args.episodes, args.seed, args.duration_scale, verbose=True, formats=formats)
+    generate(args.out, args.episodes, args.seed, args.duration_scale, verbose=True, formats=formats, task=args.task)
     return 0
 
 

@@ -25,6 +25,11 @@ without ``--fold`` to pool).
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe
     .venv/bin/python scripts/progress_probe.py runs/sample/dataset --out runs/probe_cv --folds 5
 
+``--plans TASK`` skips the dataset and the training: the two time probes alone, on the stages of
+the generator's plans (how far time tells the stage in a task, e.g. the round trip's):
+
+    .venv/bin/python scripts/progress_probe.py - --plans roundtrip --episodes 100 --out runs/probe_time
+
 Another generated dataset (``sample_data/generate.py --seed 7 --episodes 100``, ingested and
 labeled like the sample) gives a development split that the sample never sees:
 
@@ -57,10 +62,12 @@ REPO = Path(__file__).resolve().parents[1]
 def stage_labels(
     dataset: Path, ground_truth: Path = REPO / "sample_data" / "ground_truth.json"
 ) -> dict[int, np.ndarray]:
-    """Ground-truth stage index per frame of each episode, from the generator's ground_truth.json."""
+    """Ground-truth stage index per frame of each episode, from the generator's ground_truth.json (stage
+    names in their order of appearance: approach, grasp, transport, place, retreat on the sample;
+    approach_1 ... retreat_2, rest on the multi-step tasks)."""
     gt = json.loads(ground_truth.read_text())
     meta = json.loads((dataset / "meta" / "prowam.json").read_text())["ingest"]["episodes"]
-    names = ["approach", "grasp", "transport", "place", "retreat"]
+    names = list(dict.fromkeys(seg["stage"] for g in gt["episodes"] for seg in g["stages"]))  # in order
     by_name = {g["name"]: g for g in gt["episodes"]}
     out = {}
     for k, ep in enumerate(meta):
@@ -80,15 +87,21 @@ PROBE_C = (1e-3, 1e-2, 1e-1, 1.0, 10.0)  # candidate inverse L2 strengths, chose
 
 
 def probe_accuracy(
-    x_train: np.ndarray, y_train: np.ndarray, groups: np.ndarray, x_test: np.ndarray, y_test: np.ndarray
+    x_train: np.ndarray,
+    y_train: np.ndarray,
+    groups: np.ndarray,
+    x_test: np.ndarray,
+    y_test: np.ndarray,
+    folds: int = 0,
 ) -> tuple[int, int]:
     """(correct at C = 1, correct at the C picked by leave-one-training-episode-out CV) on the test frames.
 
     Standardised multinomial logistic regression. The CV only sees training episodes
-    (``groups`` = their episode index), so the held-out episodes never choose the probe.
+    (``groups`` = their episode index), so the held-out episodes never choose the probe;
+    ``folds`` > 0 groups them into that many folds instead of one per episode (many episodes).
     """
     from sklearn.linear_model import LogisticRegression
-    from sklearn.model_selection import GridSearchCV, LeaveOneGroupOut
+    from sklearn.model_selection import GridSearchCV, GroupKFold, LeaveOneGroupOut
     from sklearn.pipeline import Pipeline, make_pipeline
     from sklearn.preprocessing import StandardScaler
 
@@ -96,7 +109,8 @@ def probe_accuracy(
         return make_pipeline(StandardScaler(), LogisticRegression(max_iter=5000))
 
     fixed = probe().fit(x_train, y_train)
-    search = GridSearchCV(probe(), {"logisticregression__C": list(PROBE_C)}, cv=LeaveOneGroupOut())
+    cv = GroupKFold(n_splits=folds) if folds else LeaveOneGroupOut()
+    search = GridSearchCV(probe(), {"logisticregression__C": list(PROBE_C)}, cv=cv)
     search.fit(x_train, y_train, groups=groups)
     return int((fixed.predict(x_test) == y_test).sum()), int((search.predict(x_test) == y_test).sum())
 
@@ -206,6 +220,51 @@ def run_fold(
     }
 
 
+def plan_stage_labels(task: str, episodes: int, seed: int) -> dict[int, np.ndarray]:
+    """Ground-truth stage index per 15 fps frame of the generator's episodes 0..N-1 of ``task``
+    (``pickplace`` or a multi-step task), from their plans alone: nothing rendered or ingested."""
+    import importlib.util
+
+    from prowam_env.world import DT, FPS, load_panda
+
+    spec = importlib.util.spec_from_file_location("prowam_probe_generate", REPO / "sample_data" / "generate.py")
+    assert spec is not None and spec.loader is not None
+    gen = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = gen
+    spec.loader.exec_module(gen)
+    model, data = load_panda()
+    out = {}
+    for i in range(episodes):
+        ep = gen.plan_episode(model, data, i, seed) if task == "pickplace" else gen.plan_task_episode(
+            model, data, task, i, seed)  # fmt: skip
+        t_s = np.arange(int(ep.n_ticks * DT * FPS) + 1) / FPS
+        labels = np.zeros(len(t_s), dtype=np.int64)
+        for k, (_, a, b) in enumerate(ep.stages):
+            labels[(t_s >= a * DT) & (t_s < b * DT + 1e-9)] = k
+        out[i] = labels
+    return out
+
+
+def time_probe(stages: dict[int, np.ndarray], val_fraction: float, seed: int) -> dict[str, float]:
+    """Held-out stage accuracy (C = 1, C by 5-fold episode CV) of the probe on t / mean training length
+    and on r_t."""
+    ids = sorted(stages)
+    val = sorted(np.random.default_rng(seed).permutation(ids)[: max(1, round(val_fraction * len(ids)))].tolist())
+    train = [e for e in ids if e not in val]
+    mean_len = float(np.mean([len(stages[e]) for e in train]))
+    online = {e: np.arange(len(stages[e]))[:, None] / mean_len for e in ids}
+    privileged = {e: np.linspace(0.0, 1.0, len(stages[e]))[:, None] for e in ids}
+    groups = np.concatenate([np.full(len(stages[e]), e) for e in train])
+    y_tr = np.concatenate([stages[e] for e in train])
+    y_te = np.concatenate([stages[e] for e in val])
+    result = {"frames": int(len(y_te)), "held_out": val}
+    for name, feature in zip(TIME_FEATURES, (online, privileged), strict=True):
+        fixed, cv = probe_accuracy(np.concatenate([feature[e] for e in train]), y_tr, groups,
+                                   np.concatenate([feature[e] for e in val]), y_te, folds=5)  # fmt: skip
+        result[name] = {"C=1": fixed / len(y_te), "C_by_cv": cv / len(y_te)}
+    return result
+
+
 def main() -> int:
     from prowam_model.episodes import load_episodes
     from prowam_model.progress.train import load_config
@@ -230,7 +289,23 @@ def main() -> int:
     )
     ap.add_argument("--seed", type=int, help="training seed (default: the config's)")
     ap.add_argument("--only", choices=sorted(v for v, _ in VARIANTS.values()), nargs="+", help="train only these")
+    ap.add_argument(
+        "--plans",
+        choices=("pickplace", "roundtrip", "stack"),
+        help="no dataset, no training: the time probes alone on the generator's plans of this task (DATASET is "
+        "ignored; --episodes of them under --seed, 20%% held out)",
+    )
+    ap.add_argument("--episodes", type=int, default=100, help="with --plans: how many generator episodes")
     args = ap.parse_args()
+    if args.plans:
+        seed = 0 if args.seed is None else args.seed
+        res = time_probe(plan_stage_labels(args.plans, args.episodes, seed), 0.2, seed)
+        print(f"{args.plans}: {args.episodes} generator episodes (seed {seed}), {res['frames']} held-out frames")
+        for name in TIME_FEATURES:
+            print(f"  probe on {name:<32} C = 1 {res[name]['C=1']:.3f}   C by CV {res[name]['C_by_cv']:.3f}")
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"time_probe_{args.plans}.json").write_text(json.dumps(res, indent=2) + "\n")
+        return 0
     stages = stage_labels(args.dataset, args.ground_truth)
     model_cfg, train_cfg = load_config(args.config)
     if args.steps:

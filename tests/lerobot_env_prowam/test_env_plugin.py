@@ -115,3 +115,30 @@ def test_lerobot_eval_runs_a_stock_act_checkpoint_on_the_prowam_env(sample_datas
     info = lerobot_eval(checkpoint, tmp_path / "eval")
     overall = info["overall"]
     assert overall["n_episodes"] == 1 and 0.0 <= overall["pc_success"] <= 100.0
+
+
+@pytest.mark.parametrize(("env_type", "task"), [("prowam_roundtrip", "roundtrip"), ("prowam_stack", "stack")])
+def test_the_multi_step_tasks_are_lerobot_envs_drawing_the_same_scenes(env_type: str, task: str) -> None:
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.envs.factory import make_env
+    from lerobot.envs.utils import env_to_policy_features
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    import prowam_env
+
+    register_third_party_plugins()
+    cfg = EnvConfig.get_choice_class(env_type)(episode_length=40)
+    assert cfg.type == env_type and cfg.fps == 15
+    features = env_to_policy_features(cfg)
+    assert features["observation.images.front"].shape == (3, 128, 128) and features["action"].shape == (8,)
+    vec = make_env(cfg, n_envs=1)[env_type][0]
+    try:
+        obs, info = vec.reset(seed=[77])
+        ref = prowam_env.MultiStepEnv(prowam_env.MultiStepConfig(task=task))
+        ref_obs, _ = ref.reset(seed=77)
+        assert np.array_equal(obs["pixels"]["front"][0], ref_obs["observation.images.front"])
+        assert vec.call("task")[0] == ref.task and vec.call("_max_episode_steps")[0] == 40
+        inner = vec.envs[0].unwrapped.unwrapped_env
+        assert isinstance(inner, prowam_env.MultiStepEnv) and inner.config.task == task
+    finally:
+        vec.close()

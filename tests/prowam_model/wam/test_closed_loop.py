@@ -38,3 +38,15 @@ def test_env_kwargs_reach_the_env_and_bad_ones_are_one_line_errors(
         assert main([*args, "--env-kwargs", kwargs]) != 0
         err = capsys.readouterr().err.strip()
         assert needle in err and "\n" not in err, err
+
+
+def test_a_run_rolls_out_in_a_multi_step_task_with_its_seven_stages(stage2: Path, tmp_path: Path) -> None:
+    """The same command on prowam/RoundTrip-v0 (a policy trained on the pick-and-place: it cannot do the
+    task, the point is the evaluator): S_1 .. S_7 by the env's stage names."""
+    out = tmp_path / "rt"
+    args = ["eval", str(stage2), "--env", "prowam/RoundTrip-v0", "--episodes", "1", "--out", str(out)]
+    assert main([*args, "--env-kwargs", '{"max_steps": 4}']) == 0
+    m = json.loads((out / "closed_loop.json").read_text())
+    assert m["stage_names"][:3] == ["grasp_1", "transport_1", "place_1"] and m["stage_names"][-1] == "rest"
+    assert list(m["stage_completion"]) == [f"S_{k}" for k in range(1, 8)]
+    assert m["per_episode"][0]["steps"] == 4 and m["success_rate"] == 0.0
