@@ -10,9 +10,12 @@ Times ``--steps`` optimizer steps of the WAM + HPIM with the default config
 
 Frames/s = steps x B / wall time. Peak memory: this process's peak RSS (it holds the decoded
 frames, the Z_t cache and the text encoder) and CUDA max allocated on a GPU. With
-``--device cuda --precision bf16`` the forward runs under bf16 autocast. A figure printer, not a test.
+``--device cuda --precision bf16`` the forward runs under bf16 autocast. The default latent (the
+frozen autoencoder) is fitted before stage 2: ``--run RUN2`` takes the one a stage-2 run fitted
+(``RUN2/autoencoder/``, same config), else it is fitted first (minutes, not timed) into ``--run``.
+A figure printer, not a test.
 
-    .venv/bin/python bench/bench_train_wam.py runs/sample/dataset runs/sample/progress
+    .venv/bin/python bench/bench_train_wam.py runs/sample/dataset runs/sample/progress --run runs/sample/wam
     .venv/bin/python bench/bench_train_wam.py DS RUN1 --device cuda --precision bf16 --steps 50
 """
 
@@ -44,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--run", type=Path, default=REPO / "runs" / "sample" / "wam",
+                   help="a stage-2 run whose fitted autoencoder to use (fitted into it when it has none)")  # fmt: skip
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -51,10 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     import dataclasses
 
     from prowam_model.progress.model import load_progress_run
-    from prowam_model.wam.data import FrameSampler, collate, prepare
+    from prowam_model.wam.data import FrameSampler, attach_latents, collate, prepare, wam_frames
     from prowam_model.wam.joint_wam import JointWAM
     from prowam_model.wam.model import ProWAM
-    from prowam_model.wam.train import load_wam_config
+    from prowam_model.wam.train import fit_latent_encoder, load_wam_config
 
     dev = torch.device(args.device)
     model_cfg, train_cfg = load_wam_config(args.config)
@@ -66,6 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     pc = progress.encoder.cfg
     wam = JointWAM(model_cfg, eps[0].action.shape[1], eps[0].state.shape[1], pc.text_dim, pc.hidden,
                    pc.progress_tokens)  # fmt: skip
+    if model_cfg.latent == "autoencoder":  # the frozen latent: the run's fitted one (or fit it there), cached
+        frames = wam_frames(args.dataset, eps, data.image_key, model_cfg.image_size)
+        fit_latent_encoder(args.run, wam, frames, [e.base.episode_index for e in eps], progress=False)
+        attach_latents(eps, frames, wam.latents)
+        del frames
     model = ProWAM(progress, wam).to(dev)
     opt = torch.optim.AdamW(model.wam.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     sampler = FrameSampler(eps, train_cfg.batch_size, train_cfg.seed)

@@ -30,11 +30,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pinocchio as pin
-from gymnasium import spaces
 
 from prowam_data.constants import OBS_STATE
 from prowam_env.errors import EnvError
-from prowam_env.pick_place import ACTION_DIM, STATE_DIM
+from prowam_env.pick_place import STATE_DIM, check_action, reset_index, sample_world_spaces, track_joints
 from prowam_env.tasks import N_LEGS, TASKS, TaskScene, TaskTiming, draw_task_episode, plan_task
 from prowam_env.world import (
     CAMERA_KEY,
@@ -70,7 +69,7 @@ class MultiStepConfig:
 
     task: str = "roundtrip"  # roundtrip | stack
     # Episode.
-    max_steps: int = 500  # truncation; ~1.5x the generator's longest episodes of either task
+    max_steps: int = 500  # truncation; ~1.4x the longest of 100 generator episodes of either task (364 frames)
     scene_index: int = 0  # generator episode index drawn by reset(seed) when options has no "index"
     rest_steps: int = 15  # rest: steps after the last place with no new grasp (1 s at 15 fps)
     # Dynamics (as PickPlaceConfig).
@@ -122,19 +121,7 @@ class MultiStepEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self.render_mode = render_mode
         self.model, self._data = load_panda()  # one model, this env's own data
         self.camera = make_camera()
-        lower = self.model.lowerPositionLimit.astype(np.float32)
-        upper = self.model.upperPositionLimit.astype(np.float32)
-        self.action_space = spaces.Box(
-            low=np.append(lower[:7], np.float32(0.0)),
-            high=np.append(upper[:7], np.float32(GRIPPER_MAX_WIDTH)),
-            dtype=np.float32,
-        )
-        self.observation_space = spaces.Dict(
-            {
-                CAMERA_KEY: spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
-                OBS_STATE: spaces.Box(lower, upper, (STATE_DIM,), dtype=np.float32),
-            }
-        )
+        self.action_space, self.observation_space = sample_world_spaces(self.model)
         self._dt_s = 1.0 / (FPS * self.config.substeps)
         self._dq_max = self.model.velocityLimit[:7] * self.config.joint_speed_scale * self._dt_s
         self.stages = stage_names(N_LEGS)
@@ -176,14 +163,9 @@ class MultiStepEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         """Draw a scene: the generator's episode ``options["index"]`` (default ``config.scene_index``)
         under ``seed``; without a seed, the scene seed comes from the env's ``np_random``."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        index = options.pop("index", self.config.scene_index)
-        if options:
-            raise EnvError(f"unknown reset options {sorted(options)}; the only option is 'index'")
-        if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
-            raise EnvError(f"reset option 'index' must be an int >= 0, got {index!r}")
+        index = reset_index(options, self.config.scene_index)
         self.scene_seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
-        self.scene_index = int(index)
+        self.scene_index = index
         self.scene, self.timing = draw_task_episode(self.config.task, self.scene_seed, self.scene_index)
         self.steps = 0
         self._width = GRIPPER_MAX_WIDTH
@@ -202,7 +184,7 @@ class MultiStepEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Track the 7 joint targets and the gripper width command for 1/15 s."""
         scene = self._scene()
-        a = self._check_action(action)
+        a = check_action(action, self.action_space)
         if self._first_close_m is None and a[7] < CUBE_SIZE:  # how far off the first grasp was
             tcp = fk_tcp(self.model, self._data, self._q)
             first = self._cubes[scene.legs[0].cube]
@@ -230,24 +212,9 @@ class MultiStepEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise EnvError("MultiStepEnv: call reset() before step() or task")
         return self.scene
 
-    def _check_action(self, action: Any) -> np.ndarray:
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise EnvError(f"action must be a numeric array of shape ({ACTION_DIM},), got {action!r}") from err
-        if a.shape != (ACTION_DIM,):
-            raise EnvError(
-                f"action must have shape ({ACTION_DIM},): 7 arm joint targets (rad) then the gripper width "
-                f"command (m); got shape {a.shape}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise EnvError(f"action must be finite, got {a.tolist()}")
-        return np.clip(a, self.action_space.low, self.action_space.high)
-
     def _substep(self, q_cmd: np.ndarray, width_cmd: float) -> None:
         model, data, cfg = self.model, self._data, self.config
-        dq = np.clip(cfg.tracking_gain * (q_cmd - self._q[:7]), -self._dq_max, self._dq_max)
-        self._q[:7] = np.clip(self._q[:7] + dq, model.lowerPositionLimit[:7], model.upperPositionLimit[:7])
+        track_joints(model, self._q, q_cmd, cfg.tracking_gain, self._dq_max)
         oMtcp = fk_tcp(model, data, self._q)
         if self._held is not None and width_cmd > CUBE_SIZE + _CONTACT_EPS:
             self._drop_cube(self._held)

@@ -116,6 +116,58 @@ class PickPlaceConfig:
             )
 
 
+def sample_world_spaces(model: pin.Model) -> tuple[spaces.Box, spaces.Dict]:
+    """(action space, observation space) of the sample world's envs: 7 arm joint targets and the
+    gripper width; the camera image and the 9 joints."""
+    lower = model.lowerPositionLimit.astype(np.float32)
+    upper = model.upperPositionLimit.astype(np.float32)
+    action = spaces.Box(
+        low=np.append(lower[:7], np.float32(0.0)), high=np.append(upper[:7], np.float32(GRIPPER_MAX_WIDTH)),
+        dtype=np.float32,
+    )  # fmt: skip
+    observation = spaces.Dict(
+        {
+            CAMERA_KEY: spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
+            OBS_STATE: spaces.Box(lower, upper, (STATE_DIM,), dtype=np.float32),
+        }
+    )
+    return action, observation
+
+
+def reset_index(options: dict[str, Any] | None, default: int) -> int:
+    """The generator episode index of a reset: ``options["index"]`` (the only option), else ``default``."""
+    options = dict(options or {})
+    index = options.pop("index", default)
+    if options:
+        raise EnvError(f"unknown reset options {sorted(options)}; the only option is 'index'")
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+        raise EnvError(f"reset option 'index' must be an int >= 0, got {index!r}")
+    return int(index)
+
+
+def check_action(action: Any, space: spaces.Box) -> np.ndarray:
+    """The action as float64 (8,), clamped to ``space`` (targets beyond the joint limits or the gripper
+    range); a wrong shape or a non-finite value is refused."""
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise EnvError(f"action must be a numeric array of shape ({ACTION_DIM},), got {action!r}") from err
+    if a.shape != (ACTION_DIM,):
+        raise EnvError(
+            f"action must have shape ({ACTION_DIM},): 7 arm joint targets (rad) then the gripper width "
+            f"command (m); got shape {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise EnvError(f"action must be finite, got {a.tolist()}")
+    return np.clip(a, space.low, space.high)
+
+
+def track_joints(model: pin.Model, q: np.ndarray, q_cmd: np.ndarray, gain: float, dq_max: np.ndarray) -> None:
+    """One physics tick of the arm, in place: rate-limited first-order tracking of the joint targets."""
+    dq = np.clip(gain * (q_cmd - q[:7]), -dq_max, dq_max)
+    q[:7] = np.clip(q[:7] + dq, model.lowerPositionLimit[:7], model.upperPositionLimit[:7])
+
+
 class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     """Pick the coloured cube and place it on the coloured plate (the sample task)."""
 
@@ -129,19 +181,7 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         # One model, this env's own data
         self.model, self._data = load_panda()
         self.camera = make_camera()
-        lower = self.model.lowerPositionLimit.astype(np.float32)
-        upper = self.model.upperPositionLimit.astype(np.float32)
-        self.action_space = spaces.Box(
-            low=np.append(lower[:7], np.float32(0.0)),
-            high=np.append(upper[:7], np.float32(GRIPPER_MAX_WIDTH)),
-            dtype=np.float32,
-        )
-        self.observation_space = spaces.Dict(
-            {
-                CAMERA_KEY: spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
-                OBS_STATE: spaces.Box(lower, upper, (STATE_DIM,), dtype=np.float32),
-            }
-        )
+        self.action_space, self.observation_space = sample_world_spaces(self.model)
         self._dt_s = 1.0 / (FPS * self.config.substeps)
         self._dq_max = self.model.velocityLimit[:7] * self.config.joint_speed_scale * self._dt_s
         # Episode state, set by reset()
@@ -182,14 +222,9 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         """Draw a scene: the generator's episode ``options["index"]`` (default ``config.scene_index``)
         under ``seed``; without a seed, the scene seed comes from the env's ``np_random``."""
         super().reset(seed=seed)
-        options = dict(options or {})
-        index = options.pop("index", self.config.scene_index)
-        if options:
-            raise EnvError(f"unknown reset options {sorted(options)}; the only option is 'index'")
-        if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
-            raise EnvError(f"reset option 'index' must be an int >= 0, got {index!r}")
+        index = reset_index(options, self.config.scene_index)
         self.scene_seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
-        self.scene_index = int(index)
+        self.scene_index = index
         self.scene, self.timing = draw_episode(self.scene_seed, self.scene_index)
         self.steps = 0
         self._width = GRIPPER_MAX_WIDTH
@@ -205,7 +240,7 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Track the 7 joint targets and the gripper width command for 1/15 s."""
         self._scene()
-        a = self._check_action(action)
+        a = check_action(action, self.action_space)
         if self._first_close_m is None and a[7] < CUBE_SIZE:  # a diagnostic: how far off the first grasp was
             tcp = fk_tcp(self.model, self._data, self._q)
             self._first_close_m = float(np.linalg.norm(tcp.actInv(self._oMcube.translation)))
@@ -231,26 +266,10 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             raise EnvError("PickPlaceEnv: call reset() before step() or task")
         return self.scene
 
-    def _check_action(self, action: Any) -> np.ndarray:
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise EnvError(f"action must be a numeric array of shape ({ACTION_DIM},), got {action!r}") from err
-        if a.shape != (ACTION_DIM,):
-            raise EnvError(
-                f"action must have shape ({ACTION_DIM},): 7 arm joint targets (rad) then the gripper width "
-                f"command (m); got shape {a.shape}"
-            )
-        if not np.all(np.isfinite(a)):
-            raise EnvError(f"action must be finite, got {a.tolist()}")
-        # Targets beyond the joint limits or the gripper range are clamped to action_space
-        return np.clip(a, self.action_space.low, self.action_space.high)
-
     def _substep(self, q_cmd: np.ndarray, width_cmd: float) -> None:
         model, data, cfg = self.model, self._data, self.config
         # Arm: rate-limited first-order tracking of the joint targets
-        dq = np.clip(cfg.tracking_gain * (q_cmd - self._q[:7]), -self._dq_max, self._dq_max)
-        self._q[:7] = np.clip(self._q[:7] + dq, model.lowerPositionLimit[:7], model.upperPositionLimit[:7])
+        track_joints(model, self._q, q_cmd, cfg.tracking_gain, self._dq_max)
         oMtcp = fk_tcp(model, data, self._q)
         # Release: a command wider than the cube opens the fingers and drops it
         if self._held and width_cmd > CUBE_SIZE + _CONTACT_EPS:

@@ -33,7 +33,6 @@ from prowam_env.world import (
     CUBE_SIZE,
     CUBE_YAW_RANGE,
     HOVER_HEIGHT,
-    HOVER_S_RANGE,
     MIN_CUBE_PLATE_DISTANCE,
     MOVE_S_RANGE,
     PALETTE_NAMES,
@@ -41,7 +40,6 @@ from prowam_env.world import (
     PLATE_YAW_RANGE,
     Q_READY,
     Q_START_NOISE,
-    SPEED_RANGE,
     WORKSPACE_X,
     WORKSPACE_Y,
     Plan,
@@ -53,9 +51,13 @@ from prowam_env.world import (
 
 TASKS = ("roundtrip", "stack")
 TASK_SEED_KEY = {"roundtrip": 1, "stack": 2}  # third SeedSequence word (the pick-and-place uses 0)
-PAUSE_S_RANGE = (0.5, 2.5)  # wait before a leg (after the first: before its approach), s
-FIRST_PAUSE_S_RANGE = (0.0, 1.5)  # wait before the first leg, s
-REST_S_RANGE = (1.2, 2.0)  # still at the last retreat pose at the end, s
+# Wider than the pick-and-place's ranges, so that time does not tell the stage (the probe on
+# t / mean training length: 0.67 on the round trip, 0.62 on the stack; scripts/progress_probe.py --plans)
+PAUSE_S_RANGE = (0.5, 4.0)  # wait before a leg after the first (before its approach), s
+FIRST_PAUSE_S_RANGE = (0.0, 3.0)  # wait before the first leg, s
+REST_S_RANGE = (1.2, 3.0)  # still at the last retreat pose at the end, s
+HOVER_S_RANGE = (0.2, 1.5)  # still above the cube before the grasp, s
+SPEED_RANGE = (0.15, 0.45)  # mean Cartesian speed of each approach and transport, m/s
 N_LEGS = 2  # legs of every task here: stages grasp_k, transport_k, place_k for k = 1, 2, then rest
 
 

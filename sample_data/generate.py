@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -186,42 +186,64 @@ def plan_episode(model: pin.Model, data: pin.Data, index: int, seed: int, durati
     )
 
 
-def simulate(model: pin.Model, data: pin.Data, ep: Episode) -> None:
-    """IK along the TCP path, gripper dynamics, cube attachment; checks FK < 1 mm."""
-    n = ep.n_ticks + 1
-    q = np.zeros((n, 9))
-    q_arm = np.concatenate([ep.scene.q_start, [0.0, 0.0]])
+def gripper_widths(n_ticks: int, closed: Callable[[int], bool]) -> np.ndarray:
+    """The gripper width at ticks 0..n_ticks: it moves at finite speed towards the last command
+    (``closed(k - 1)``), blocked at the cube width while closing (the demonstrations always close on one)."""
+    widths = np.empty(n_ticks + 1)
     width = GRIPPER_MAX_WIDTH
-    fid = model.getFrameId(EE_FRAME)
-    max_err = 0.0
-    for k in range(n):
-        # Gripper: the width moves at finite speed towards the last command, blocked by the cube
+    for k in range(n_ticks + 1):
         if k > 0:
-            closing = ep.close_tick <= k - 1 < ep.open_tick
+            closing = closed(k - 1)
             cmd = GRIPPER_CLOSE_CMD if closing else GRIPPER_OPEN_CMD
             width = gripper_step(width, cmd, DT, min_width=CUBE_SIZE if closing else 0.0)
-            if abs(width - CUBE_SIZE) < 1e-9 and ep.attach_tick < 0 and k - 1 >= ep.close_tick:
-                ep.attach_tick = k
-        # Arm: CLIK warm-started from the previous solution
-        oMdes = tcp_path(ep.waypoints, k)
-        q_arm = solve_ik(model, data, oMdes, q_arm, ep.scene.q_start)
+        widths[k] = width
+    return widths
+
+
+def contact_tick(widths: np.ndarray, close_tick: int) -> int:
+    """The first tick after ``close_tick`` at which the fingers touch the cube (-1 if none)."""
+    touching = np.flatnonzero(np.abs(widths[close_tick + 1 :] - CUBE_SIZE) < 1e-9)
+    return int(close_tick + 1 + touching[0]) if len(touching) else -1
+
+
+def track_tcp(
+    model: pin.Model, data: pin.Data, name: str, waypoints: Sequence[Waypoint], q_start: np.ndarray, widths: np.ndarray
+) -> tuple[np.ndarray, list[pin.SE3], float]:
+    """(q per tick, desired TCP per tick, max FK error): CLIK warm-started from the previous tick along
+    the TCP path, the fingers at ``widths``; checks that FK of the joints reproduces the path (< 1 mm,
+    < 0.01 rad) within the joint limits."""
+    q = np.zeros((len(widths), 9))
+    q_arm = np.concatenate([q_start, [0.0, 0.0]])
+    fid = model.getFrameId(EE_FRAME)
+    max_err = 0.0
+    tcp_des = []
+    for k, width in enumerate(widths):
+        oMdes = tcp_path(waypoints, k)
+        q_arm = solve_ik(model, data, oMdes, q_arm, q_start)
         q_arm[7:] = width / 2
         q[k] = q_arm
-        # Check: FK of the logged joints reproduces the TCP path
         pin.framesForwardKinematics(model, data, q[k])
         err = float(np.linalg.norm(data.oMf[fid].translation - oMdes.translation))
         rot_err = float(np.linalg.norm(pin.log3(data.oMf[fid].rotation.T @ oMdes.rotation)))
         if err >= 1e-3 or rot_err >= 1e-2:
             raise RuntimeError(
-                f"{ep.name}: IK failed at tick {k}: position error {err:.2e} m, rotation error {rot_err:.2e} rad"
+                f"{name}: IK failed at tick {k}: position error {err:.2e} m, rotation error {rot_err:.2e} rad"
             )
         max_err = max(max_err, err)
-        ep.tcp_des.append(oMdes)
+        tcp_des.append(oMdes)
+    if np.any(q[:, :7] < model.lowerPositionLimit[:7]) or np.any(q[:, :7] > model.upperPositionLimit[:7]):
+        raise RuntimeError(f"{name}: joint limits violated")
+    return q, tcp_des, max_err
+
+
+def simulate(model: pin.Model, data: pin.Data, ep: Episode) -> None:
+    """IK along the TCP path, gripper dynamics, cube attachment; checks FK < 1 mm."""
+    widths = gripper_widths(ep.n_ticks, ep.closed)
+    ep.attach_tick = contact_tick(widths, ep.close_tick)
+    q, ep.tcp_des, max_err = track_tcp(model, data, ep.name, ep.waypoints, ep.scene.q_start, widths)
     lift_tick = next(w.tick for w in ep.waypoints if w.name == "closed")
     if ep.attach_tick < 0 or ep.attach_tick >= lift_tick:
         raise RuntimeError(f"{ep.name}: gripper did not close on the cube before the lift")
-    if np.any(q[:, :7] < model.lowerPositionLimit[:7]) or np.any(q[:, :7] > model.upperPositionLimit[:7]):
-        raise RuntimeError(f"{ep.name}: joint limits violated")
     ep.q = q
     ep.fk_max_err = max_err
     # Cube: rigidly attached to the TCP between contact and the open command
@@ -334,36 +356,9 @@ def plan_task_episode(
 def simulate_task(model: pin.Model, data: pin.Data, ep: TaskEpisode) -> None:
     """IK along the TCP path, gripper dynamics, each leg's cube attached at contact and dropped onto
     its target at the open command; checks FK < 1 mm and every place within 1 cm of its target."""
-    n = ep.n_ticks + 1
-    q = np.zeros((n, 9))
-    q_arm = np.concatenate([ep.scene.q_start, [0.0, 0.0]])
-    width = GRIPPER_MAX_WIDTH
-    fid = model.getFrameId(EE_FRAME)
-    max_err = 0.0
-    attach = [-1] * len(ep.scene.legs)
-    for k in range(n):
-        if k > 0:
-            closing = ep.closed(k - 1)
-            width = gripper_step(width, GRIPPER_CLOSE_CMD if closing else GRIPPER_OPEN_CMD, DT,
-                                 min_width=CUBE_SIZE if closing else 0.0)  # fmt: skip
-            for leg, (close_tick, _) in enumerate(ep.plan.closed):
-                if abs(width - CUBE_SIZE) < 1e-9 and attach[leg] < 0 and close_tick <= k - 1 and closing:
-                    attach[leg] = k
-        oMdes = tcp_path(ep.plan.waypoints, k)
-        q_arm = solve_ik(model, data, oMdes, q_arm, ep.scene.q_start)
-        q_arm[7:] = width / 2
-        q[k] = q_arm
-        pin.framesForwardKinematics(model, data, q[k])
-        err = float(np.linalg.norm(data.oMf[fid].translation - oMdes.translation))
-        rot_err = float(np.linalg.norm(pin.log3(data.oMf[fid].rotation.T @ oMdes.rotation)))
-        if err >= 1e-3 or rot_err >= 1e-2:
-            raise RuntimeError(
-                f"{ep.name}: IK failed at tick {k}: position error {err:.2e} m, rotation error {rot_err:.2e} rad"
-            )
-        max_err = max(max_err, err)
-        ep.tcp_des.append(oMdes)
-    if np.any(q[:, :7] < model.lowerPositionLimit[:7]) or np.any(q[:, :7] > model.upperPositionLimit[:7]):
-        raise RuntimeError(f"{ep.name}: joint limits violated")
+    widths = gripper_widths(ep.n_ticks, ep.closed)
+    attach = [contact_tick(widths, close_tick) for close_tick, _ in ep.plan.closed]
+    q, ep.tcp_des, max_err = track_tcp(model, data, ep.name, ep.plan.waypoints, ep.scene.q_start, widths)
     ep.q, ep.fk_max_err, ep.attach_ticks = q, max_err, attach
     # Cube tracks: rest, held from contact, dropped at the open command onto the support below
     poses = ep.scene.cube_poses()
