@@ -444,15 +444,25 @@ def copy_records(row_dir: Path, dest: Path) -> None:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """One line per row and env (an env column when the rows were evaluated in several)."""
+    from prowam_model.wam.analysis import failure_stages
+
     several = len({r.get("env") for r in rows}) > 1
+    k_max = max(len(r["stage_completion"]) for r in rows)
+    # one column per stage while every row has the same stages, else S_1 / ... / S_K of each row in one column
+    same = len({len(r["stage_completion"]) for r in rows}) == 1
+    s_head = " | ".join(f"S_{k}" for k in range(1, k_max + 1)) if same else "S_1 / ... / S_K"
     head = (
         "| row | " + ("env | " if several else "") + "flags | samples (steps x batch) | success [95% Wilson] "
-        "| S_1 | S_2 | S_3 | mean length | train wall | trainable params | held-out L1 (step 1 / last) | gate AUROC |"
+        f"| {s_head} | failed at (trials by the first stage not completed) | mean length | train wall "
+        "| trainable params | held-out L1 (step 1 / last) | gate AUROC |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         lo, hi = r["success_ci95"]
-        s = r["stage_completion"]
+        s = [r["stage_completion"][f"S_{k}"] for k in range(1, len(r["stage_completion"]) + 1)]
+        s_cells = " | ".join(f"{v:.2f}" for v in s) if same else " / ".join(f"{v:.2f}" for v in s)
+        failed = failure_stages(r["per_episode"], r["stage_names"]) if "per_episode" in r else {}
+        failed_cell = ", ".join(f"{name} {n}" for name, n in failed.items() if n) or "-"
         off = r.get("offline")
         l1 = (
             f"{off['action_l1']:.4f} ({off['action_l1_by_step'][0]:.4f} / {off['action_l1_by_step'][-1]:.4f})"
@@ -464,7 +474,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {r['row']} | "
             + (f"{r.get('env')} | " if several else "")
             + f"{r['flags'] or '-'} | {r['steps'] * r['batch']} ({r['steps']} x {r['batch']}) | "
-            f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {s['S_1']:.2f} | {s['S_2']:.2f} | {s['S_3']:.2f} | "
+            f"{r['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | {s_cells} | {failed_cell} | "
             f"{r['mean_steps']:.1f} | {r['train_wall_s'] / 60:.0f} min | {r['trainable_parameters'] / 1e6:.2f} M | "
             f"{l1} | {auroc} |"
         )

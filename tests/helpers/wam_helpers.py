@@ -95,3 +95,17 @@ def sample_camera() -> CameraConfig:
         width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
         T_world_camera=cam.oMc.homogeneous.tolist(),
     )  # fmt: skip
+
+
+def short_env(max_steps: int = 3) -> str:
+    """The sample task cut at ``max_steps`` steps, registered under its own id (other outcomes than
+    prowam/PickPlace-v0): rollouts of an untrained policy for tests that need one but not its 200 steps."""
+    import gymnasium as gym
+
+    from prowam_env import PickPlaceConfig
+
+    short = f"prowam_test/PickPlace{max_steps}-v0"
+    if short not in gym.registry:
+        config = PickPlaceConfig(max_steps)
+        gym.register(short, entry_point="prowam_env.pick_place:PickPlaceEnv", kwargs={"config": config})
+    return short

@@ -13,6 +13,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "scripts"))
 import closed_loop_table  # noqa: E402
+from wam_helpers import short_env  # noqa: E402
 
 WAM_TOML = """
 [model]
@@ -38,18 +39,6 @@ warmup_steps = 0
 checkpoint_every = 2
 log_every = 1
 """
-
-
-def short_env() -> str:
-    """The sample task cut at 3 steps (another env id, other outcomes): rollouts for tests that need one."""
-    import gymnasium as gym
-
-    from prowam_env import PickPlaceConfig
-
-    short = "prowam_test/PickPlaceShort-v0"
-    if short not in gym.registry:
-        gym.register(short, entry_point="prowam_env.pick_place:PickPlaceEnv", kwargs={"config": PickPlaceConfig(3)})
-    return short
 
 
 def table_args(stage1: tuple[Path, Path], tmp_path: Path, rows: str, *extra: str) -> tuple[Path, Path, Path, list[str]]:
@@ -151,6 +140,31 @@ def test_an_ablation_row_changes_its_switch_and_nothing_else() -> None:
             assert spec.progress and model == base_model, name  # an SS-DTPE row: only its stage 1 differs
 
 
+def _row(name: str, stage_names: list[str], outcomes: list[list[bool]]) -> dict:
+    from prowam_env.rollout import EpisodeOutcome, RolloutResult
+
+    episodes = [EpisodeOutcome(i, "t", all(o), tuple(o), 10, None) for i, o in enumerate(outcomes)]
+    result = RolloutResult(episodes, tuple(stage_names)).to_dict()
+    return {"row": name, "flags": "", "steps": 4, "batch": 2, "train_wall_s": 60.0, "offline": None, "paper": "p",
+            "trainable_parameters": 1000, "env": "e", **result}  # fmt: skip
+
+
+def test_the_table_has_one_column_per_stage_and_counts_failures_by_stage() -> None:
+    names = ["grasp_1", "transport_1", "place_1", "grasp_2", "transport_2", "place_2", "rest"]
+    ok, at_grasp_2, at_rest = [True] * 7, [True] * 3 + [False] * 4, [True] * 6 + [False]
+    text = closed_loop_table.table([_row("a", names, [ok, at_grasp_2, at_grasp_2, at_rest])])
+    head, _, line = text.splitlines()[:3]
+    assert "| S_7 |" in head and "S_8" not in head
+    cells = [c.strip() for c in line.split("|")]
+    assert cells[cells.index("0.25 [0.05, 0.70]") + 1 : cells.index("0.25 [0.05, 0.70]") + 9] == [
+        "1.00", "1.00", "1.00", "0.50", "0.50", "0.50", "0.25", "grasp_2 2, rest 1"
+    ]  # fmt: skip
+    # rows of tasks with different stages (several envs): S_1 / ... / S_K in one column
+    other = _row("b", ["grasp", "transport", "place"], [[True, False, False]])
+    text = closed_loop_table.table([_row("a", names, [ok]), other])
+    assert "S_1 / ... / S_K" in text and "| 1.00 / 0.00 / 0.00 | transport 1 |" in text
+
+
 def test_rows_expand_ablations_once_each() -> None:
     names = closed_loop_table.expand_rows("prowam,ablations,no_inter,act")
     assert names[0] == "prowam" and names[-1] == "act"
@@ -219,7 +233,7 @@ def test_rows_are_evaluated_in_every_env_given(
     assert all(r["env_kwargs"] == {"render_mode": "rgb_array"} for r in rows)
     assert rows[1]["mean_steps"] == 3 and rows[0]["mean_steps"] > 3  # each env's own rollouts
     assert (out / "prowam" / "closed_loop.json").is_file()
-    assert (out / "prowam" / "closed_loop_prowam_test_PickPlaceShort-v0.json").is_file()
+    assert (out / "prowam" / "closed_loop_prowam_test_PickPlace3-v0.json").is_file()
     assert printed.count("- prowam: the full model") == 1
 
 

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from wam_helpers import TINY_W
+from wam_helpers import TINY_W, short_env
 
 from prowam_cli.main import main
 from prowam_data.constants import GATE_TARGET
@@ -48,7 +48,7 @@ def test_analyses_run_from_the_cli_and_write_their_figures(
         assert 0.0 < r["future_mass_with"] <= 1.0 and 0.0 < r["future_mass_without"] <= 1.0
     out = tmp_path / "fp"
     args = ["eval", str(stage2), "--analysis", "future-perturbation", "--out", str(out), "--stride", "8"]
-    assert main([*args, "--env", "prowam/PickPlace-v0", "--episodes", "1"]) == 0
+    assert main([*args, "--env", short_env(12), "--episodes", "1"]) == 0  # an untrained policy: 12 steps suffice
     f = json.loads((out / "analysis.json").read_text())
     assert f["groups"] == {"near": [0], "long": [1]}  # TINY_W: 2 future frames
     assert set(f["offline"]) == {"none", "near", "long"}
@@ -59,7 +59,7 @@ def test_analyses_run_from_the_cli_and_write_their_figures(
     out = tmp_path / "fs"
     assert main(["eval", str(stage2), "--analysis", "failure-stages", "--out", str(out)]) == 1
     assert "give --env" in capsys.readouterr().err
-    assert main(["eval", str(stage2), "--analysis", "failure-stages", "--env", "prowam/PickPlace-v0",
+    assert main(["eval", str(stage2), "--analysis", "failure-stages", "--env", short_env(12),
                  "--episodes", "2", "--out", str(out)]) == 0  # fmt: skip
     s = json.loads((out / "analysis.json").read_text())
     assert sum(s["failure_stages"].values()) == round(s["episodes"] * (1 - s["success_rate"]))
