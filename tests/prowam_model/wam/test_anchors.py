@@ -20,6 +20,7 @@ from prowam_model.wam.anchors import (
     anchor_statistics,
     anchor_targets,
     backproject,
+    gripper_phases,
     pixel_grid,
 )
 from prowam_model.wam.eval import evaluate_wam
@@ -46,6 +47,34 @@ def test_the_sample_config_holds_the_generators_camera() -> None:
     assert cfg.anchors == 2 and cfg.camera is not None
     np.testing.assert_allclose(cfg.camera.T_world_camera, sample_camera().T_world_camera, atol=1e-5)
     assert WAMConfig.from_dict(cfg.to_dict()) == cfg  # the run's config.json round-trips the calibration
+
+
+def test_the_multi_step_config_is_the_sample_recipe_with_four_anchors() -> None:
+    sample, sample_train = load_wam_config(REPO / "configs" / "wam_anchors.toml")
+    multi, multi_train = load_wam_config(REPO / "configs" / "wam_multi_step.toml")
+    assert multi.anchors == 4 and multi_train == sample_train
+    assert dataclasses.replace(multi, anchors=sample.anchors) == sample
+
+
+def test_two_legs_give_four_anchors_and_five_phases() -> None:
+    """A round trip's gripper: close, open, close, open. Four anchors, each ahead of its frames; the phase
+    counts the crossings (0 before the first grasp, 4 after the last release)."""
+    camera = sample_camera()
+    t = np.arange(60)
+    ee = np.column_stack([0.4 + 0.002 * t, 0.004 * t - 0.1, np.full(60, 0.05)])
+    command = np.full(60, 0.08)
+    command[10:25] = command[40:52] = 0.0  # closed over the two carries
+    flag = np.zeros(60)
+    flag[[10, 11, 25, 26, 40, 52]] = 1  # the gate labels' anchor frames: grasp 10, release 25, grasp 40, release 52
+    uv, valid, where = anchor_targets(ee, flag, camera, anchors=4)
+    np.testing.assert_allclose(where, ee[[10, 25, 40, 52]], atol=1e-6)
+    for k, t_k in enumerate([10, 25, 40, 52]):
+        assert valid[: t_k + 1, k].all() and not valid[t_k + 1 :, k].any()
+        np.testing.assert_allclose(uv[0, k], camera.project(ee[t_k])[0][0])
+    phases = gripper_phases(command, 0.04)  # a_t executed at t, seen from t + 1
+    assert phases.tolist() == [0] * 11 + [1] * 15 + [2] * 15 + [3] * 12 + [4] * 7
+    delayed = gripper_phases(command, 0.04, delay=3)
+    assert delayed.tolist() == [0] * 14 + [1] * 15 + [2] * 15 + [3] * 12 + [4] * 4
 
 
 @pytest.mark.parametrize(
