@@ -447,10 +447,10 @@ def table(rows: list[dict[str, Any]]) -> str:
     from prowam_model.wam.analysis import failure_stages
 
     several = len({r.get("env") for r in rows}) > 1
-    k_max = max(len(r["stage_completion"]) for r in rows)
     # one column per stage while every row has the same stages, else S_1 / ... / S_K of each row in one column
-    same = len({len(r["stage_completion"]) for r in rows}) == 1
-    s_head = " | ".join(f"S_{k}" for k in range(1, k_max + 1)) if same else "S_1 / ... / S_K"
+    n_stages = {len(r["stage_completion"]) for r in rows}
+    same = len(n_stages) == 1
+    s_head = " | ".join(f"S_{k}" for k in range(1, max(n_stages) + 1)) if same else "S_1 / ... / S_K"
     head = (
         "| row | " + ("env | " if several else "") + "flags | samples (steps x batch) | success [95% Wilson] "
         f"| {s_head} | failed at (trials by the first stage not completed) | mean length | train wall "
