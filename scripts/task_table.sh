@@ -4,7 +4,8 @@
 # 1. generate 40 episodes of the task (sample_data/generate.py --task, seed 0, MCAP only) into
 #    runs/TASK/logs, ingest them with the sample's mapping and label them with the sample's labels
 #    config (gate targets with D_pre = D_post = 20, prefix targets);
-# 2. stage 1 (SS-DTPE, the CPU preset) into runs/TASK/progress, its evidence checks (prowam eval
+# 2. stage 1 (SS-DTPE, configs/progress_multi_step.toml: the CPU preset at three times the sample's
+#    steps, for episodes three times as long) into runs/TASK/progress, its evidence checks (prowam eval
 #    --stage progress: obs-frozen, act-mean) and the stage probe (scripts/progress_probe.py on the
 #    generator's ground-truth stages: Z_t against t / mean training length and r_t) into runs/TASK/probe;
 # 3. scripts/closed_loop_table.py: every row of ROWS trained at the same budget (3000 x 32 samples,
@@ -40,12 +41,13 @@ fi
 if [ ! -e "$root/progress/done" ]; then
   resume=()
   [ -e "$root/progress/checkpoints/last" ] && resume=(--resume)
-  "$prowam" train "$root/dataset" --stage progress --out "$root/progress" "${resume[@]}"
+  "$prowam" train "$root/dataset" --stage progress --out "$root/progress" \
+    --config configs/progress_multi_step.toml "${resume[@]}"
   touch "$root/progress/done"
 fi
 "$prowam" eval "$root/progress" "$root/dataset" --stage progress | tee "$root/progress_eval.txt"
 if [ ! -f "$root/probe/probe.json" ]; then
-  # the probe's "mamba" run is stage 1 itself (same default config, seed and split: the same weights),
+  # the probe's "mamba" run is stage 1 itself (same config, seed and split: the same weights),
   # so it is copied rather than trained again
   [ -d "$root/probe/mamba" ] || { mkdir -p "$root/probe" && cp -r "$root/progress" "$root/probe/mamba"; }
   "$py" scripts/progress_probe.py "$root/dataset" --ground-truth "$root/logs/ground_truth.json" \

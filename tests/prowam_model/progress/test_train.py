@@ -321,6 +321,10 @@ def test_committed_configs_load() -> None:
     assert (paper_model.hidden, paper_model.heads, paper_model.progress_tokens) == (256, 8, 8)
     assert (paper_model.mamba_state, paper_model.mamba_conv, paper_model.mamba_expand) == (16, 4, 2)
     assert (paper_model.tau_p, paper_model.lambda_ord, paper_train.lr) == (0.1, 0.2, 1e-4)
+    # the multi-step tasks' stage 1 is the CPU default with three times the steps (episodes three times as long)
+    multi_model, multi_train = load_config(repo / "configs" / "progress_multi_step.toml")
+    assert multi_model == default_model and multi_train.steps == 3 * default_train.steps
+    assert dataclasses.replace(multi_train, steps=default_train.steps) == default_train
 
 
 def test_all_objectives_off_keeps_the_random_initialisation(labeled: Path, tmp_path: Path) -> None:
