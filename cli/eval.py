@@ -79,6 +79,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "and sample the rest to continue them (small backbone)",
     )
     p.add_argument(
+        "--gripper-min-hold",
+        type=int,
+        default=0,
+        metavar="N",
+        help="closed loop, end-effector chunks in the anchor frame: once the executed gripper command crosses the "
+        "phase threshold it keeps that side for at least N ticks (default 0: off)",
+    )
+    p.add_argument(
         "--relocate-anchors",
         action="store_true",
         help="closed loop, runs with wam.anchors: locate the anchors again in every chunk's frame (default: keep "
@@ -208,6 +216,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
             progress=sys.stderr.isatty(), euler_steps=args.euler_steps, async_lead=args.async_lead,
             anchor_latch=not args.relocate_anchors, async_inpaint=args.async_inpaint,
+            gripper_min_hold=args.gripper_min_hold,
             env_kwargs=parse_env_kwargs(args.env_kwargs),
         )  # fmt: skip
     except (EnvSetupError, EnvError, PolicyError, ValueError) as err:

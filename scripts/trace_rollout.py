@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", default="prowam/RoundTrip-v0")
     p.add_argument("--seeds", type=int, nargs="+", default=[1000, 1001, 1002])
     p.add_argument("--n-action-steps", type=int, default=None, help="a run's actions executed per chunk")
+    p.add_argument("--gripper-min-hold", type=int, default=0, help="a run's gripper hold (prowam eval's option)")
     p.add_argument("--csv", type=Path, default=None, help="every step's TCP, cube and command")
     args = p.parse_args(argv)
     if (args.run is None) == (not args.expert):
@@ -136,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         from prowam_model.wam.policy import ProWAMPolicy
 
-        policy = ProWAMPolicy.from_run(args.run, n_action_steps=args.n_action_steps, seed=args.seeds[0])
+        policy = ProWAMPolicy.from_run(
+            args.run, n_action_steps=args.n_action_steps, seed=args.seeds[0], gripper_min_hold=args.gripper_min_hold
+        )
     rows: list[list[Any]] = []
     for seed in args.seeds:
         tr = trace_episode(env, policy, seed)

@@ -61,6 +61,7 @@ def evaluate_closed_loop(
     async_lead: int = 0,
     anchor_latch: bool = True,
     async_inpaint: bool = False,
+    gripper_min_hold: int = 0,
     env_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
@@ -70,7 +71,7 @@ def evaluate_closed_loop(
         raise ValueError(f"--episodes must be >= 1 for a closed-loop eval, got {episodes}")
     policy = ProWAMPolicy.from_run(
         run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead,
-        anchor_latch=anchor_latch, async_inpaint=async_inpaint,
+        anchor_latch=anchor_latch, async_inpaint=async_inpaint, gripper_min_hold=gripper_min_hold,
     )  # fmt: skip
     env = make_env(env_name, env_kwargs)
     try:
@@ -87,6 +88,7 @@ def evaluate_closed_loop(
         "euler_steps": euler_steps,
         "async_lead": async_lead,
         "async_inpaint": async_inpaint,
+        "gripper_min_hold": gripper_min_hold,
         "anchor_latch": anchor_latch if policy.cfg.anchors else None,
         "variant": policy.cfg.variant,
         **result.to_dict(),

@@ -63,6 +63,7 @@ class ProWAMPolicy:
         kv_cache: bool = True,
         anchor_latch: bool = True,
         async_inpaint: bool = False,
+        gripper_min_hold: int = 0,
     ) -> None:
         self.model = model.to(device).eval()
         self.config = config
@@ -104,6 +105,14 @@ class ProWAMPolicy:
             thr = float(self.model.wam.phase_threshold)
             mean, std = float(self.action_norm.mean[GRIPPER_COLUMN]), float(self.action_norm.std[GRIPPER_COLUMN])
             self._gripper_threshold = thr * std + mean
+        # end-effector chunks: once the executed gripper command crosses the phase threshold it keeps that side
+        # for at least this many ticks (0: off), so a chunk whose sampled command flickers around the threshold
+        # neither drops the cube a tick after closing on it nor advances the phase with a close it never made
+        if gripper_min_hold < 0:
+            raise ValueError(f"gripper_min_hold must be >= 0 ticks, got {gripper_min_hold}")
+        if gripper_min_hold and self._gripper_threshold is None:
+            raise ValueError("gripper_min_hold needs a run with end-effector chunks in the anchor frame (anchor_frame)")
+        self.gripper_min_hold = gripper_min_hold
         self.image_key = str(config["image_key"])
         self.text_encoder = text_encoder_for(config["progress_config"])
         self.seed = seed
@@ -141,6 +150,7 @@ class ProWAMPolicy:
         self.last_gate: float | None = None
         self._above: bool | None = None  # wam.anchor_frame: the last executed gripper command above the threshold
         self._crossings: list[int] = []  # ticks whose executed gripper command crossed the threshold
+        self._last_gripper = 0.0  # the last executed gripper command (gripper_min_hold)
         self._anchor_uv: torch.Tensor | None = None  # anchor_latch: the first frame's anchor positions
 
     @property
@@ -277,13 +287,20 @@ class ProWAMPolicy:
             if self.async_inpaint and self._queue_model is not None:  # the actions executed while it samples
                 prefix = self._queue_model[-self.async_lead :]  # (async_lead, A)
             self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw, prefix)
-        chunk = np.stack(self._queue)
-        executed = self._queue.pop(0)
         if self._gripper_threshold is not None and self.ee is not None:  # the phase the next chunk starts in
-            above = bool(executed[self.ee.other_cols[0]] > self._gripper_threshold)
+            col = self.ee.other_cols[0]
+            above = bool(self._queue[0][col] > self._gripper_threshold)
+            holding = bool(self._crossings) and self._t - self._crossings[-1] < self.gripper_min_hold
+            if self._above is not None and above != self._above and holding:
+                self._queue[0] = self._queue[0].copy()
+                self._queue[0][col] = self._last_gripper  # still within the hold: the last command on this side
+                above = self._above
             if self._above is not None and above != self._above:
                 self._crossings.append(self._t)
             self._above = above
+            self._last_gripper = float(self._queue[0][col])
+        chunk = np.stack(self._queue)
+        executed = self._queue.pop(0)
         self._prev_action = torch.from_numpy(self.joint_action_norm(executed))[None].to(self.device)  # a_{t-1}
         self._z_prev = z
         self._t += 1

@@ -106,12 +106,20 @@ def test_training_learns_offsets_from_the_recorded_anchor() -> None:
     assert torch.isfinite(out.loss) and out.parts["act"] > 0
 
 
-def test_a_run_in_the_anchor_frame_counts_phases_as_training_does(stage1: tuple[Path, Path]) -> None:
+@pytest.fixture(scope="module")
+def anchor_frame_run(stage1: tuple[Path, Path]) -> Path:
     root, progress = stage1
     run = root.parent / "wam_anchor_frame"
     cfg = dataclasses.replace(TINY_W, anchors=2, anchor_width=8, camera=sample_camera(), action_space="ee",
                               anchor_frame=True, anchor_switch_delay=3)  # fmt: skip
     train_wam(root, run, progress, cfg, WAMTrainConfig(steps=4, batch_size=4, warmup_steps=0, log_every=1))
+    return run
+
+
+def test_a_run_in_the_anchor_frame_counts_phases_as_training_does(
+    stage1: tuple[Path, Path], anchor_frame_run: Path
+) -> None:
+    root, run = stage1[0], anchor_frame_run
     assert json.loads((run / "config.json").read_text())["model"]["anchor_frame"] is True
     assert "anchors" in evaluate_wam(run, root, stride=8)  # held-out frames get their phases too
     for latch in (False, True):
@@ -137,6 +145,46 @@ def test_a_run_in_the_anchor_frame_counts_phases_as_training_does(stage1: tuple[
     assert main(["eval", str(run), "--env", "prowam/PickPlace-v0", "--episodes", "1", "--relocate-anchors",
                  "--out", str(out)]) == 0  # fmt: skip
     assert json.loads((out / "closed_loop.json").read_text())["anchor_latch"] is False
+
+
+@pytest.mark.parametrize("hold", [0, 5])
+def test_the_gripper_hold_keeps_a_flickering_command_on_the_side_it_crossed_to(
+    anchor_frame_run: Path, hold: int
+) -> None:
+    """Chunks whose gripper command alternates every tick: without a hold every tick is a crossing (and a
+    phase), with one the executed command stays on the side it crossed to for ``hold`` ticks."""
+    policy = ProWAMPolicy.from_run(anchor_frame_run, gripper_min_hold=hold)
+    col, thr = policy.ee.other_cols[0], policy._gripper_threshold  # type: ignore[union-attr]
+    assert thr is not None
+    lo, hi = float(np.float32(thr - 0.02)), float(np.float32(thr + 0.02))  # exact in the float32 chunk
+    n = policy.n_action_steps
+
+    def flicker(batch: object, skip: int, state: object = None, prefix: object = None) -> tuple:
+        chunk = np.zeros((n, len(policy.ee.action_names)), dtype=np.float32)  # type: ignore[union-attr]
+        chunk[:, :7] = np.asarray(state)[:7]  # the arm stays where it is
+        chunk[:, col] = [lo if (policy._t + i) % 2 == 0 else hi for i in range(n)]  # open, close, open, ...
+        return chunk, 0.0, torch.zeros(n, 1)
+
+    policy._plan = flicker  # type: ignore[method-assign]
+    env = PickPlaceEnv()
+    obs, info = env.reset(seed=1000)
+    executed = [float(policy.act(obs, info["task"])[0][col]) for _ in range(3 * n)]
+    env.close()
+    above = [c > thr for c in executed]
+    crossings = [t for t in range(1, len(above)) if above[t] != above[t - 1]]
+    assert crossings == policy._crossings
+    if hold == 0:
+        assert executed == [lo if t % 2 == 0 else hi for t in range(3 * n)]  # as sampled
+    else:
+        assert crossings == list(range(1, 3 * n, hold))  # a new side at most every `hold` ticks
+        assert set(executed) == {lo, hi}  # held with the last command of its side, nothing invented
+    with pytest.raises(ValueError, match="gripper_min_hold must be >= 0"):
+        ProWAMPolicy.from_run(anchor_frame_run, gripper_min_hold=-1)
+
+
+def test_the_gripper_hold_needs_the_anchor_frame(stage2: Path) -> None:
+    with pytest.raises(ValueError, match="gripper_min_hold needs a run with end-effector chunks"):
+        ProWAMPolicy.from_run(stage2, gripper_min_hold=3)
 
 
 def test_an_action_prefix_is_given_and_returned_in_absolute_units_with_the_anchor_frame() -> None:
