@@ -6,6 +6,9 @@ gripper event: the step, the command (close / open), the TCP-to-cube offset in t
 (dx, dy, dz, mm) of the cube the current leg moves, the cube held, and the stages latched so far.
 A last line per episode counts the events: the expert has one close and one open per leg, so more
 is the gripper chattering. With ``--csv`` every step's TCP, cube and command go to a file as well.
+With ``--anchors`` (a run with the anchor head) it also prints how far each anchor the policy latched
+from the episode's first frame lies from the expert's TCP at the same gripper event of the same scene
+(the anchor's training target), in the table plane (mm), and their median and 90th percentile.
 
     .venv/bin/python scripts/trace_rollout.py runs/roundtrip/table/prowam/run \\
         --env prowam/RoundTrip-v0 --seeds 1000 1001 1003
@@ -34,6 +37,7 @@ class GripperEvent:
     close: bool  # the command went below the cube's width (True) or back above it
     cube: int  # the cube the current leg moves
     offset_mm: tuple[float, float, float]  # TCP - cube centre, world frame
+    tcp: tuple[float, float, float]  # the TCP, world frame (m)
     held: int | None  # the cube held when the command changed
     stages: tuple[str, ...]  # latched so far
 
@@ -87,7 +91,9 @@ def trace_episode(env: Any, policy: Any, seed: int) -> EpisodeTrace:
         if close != closed:
             d = tuple(float(x) for x in 1000.0 * (tcp - cube))
             done_stages = tuple(n for n, v in info["stages"].items() if v)
-            out.events.append(GripperEvent(env.steps, close, i, d, _held(env), done_stages))  # type: ignore[arg-type]
+            out.events.append(
+                GripperEvent(env.steps, close, i, d, tuple(tcp.tolist()), _held(env), done_stages)  # type: ignore[arg-type]
+            )
             closed = close
         out.rows.append([seed, env.steps, *tcp.tolist(), *cube.tolist(), float(a[7]), _held(env)])
         obs, _, terminated, truncated, info = env.step(a)
@@ -114,6 +120,22 @@ def format_trace(tr: EpisodeTrace) -> list[str]:
     return lines
 
 
+def anchor_errors_mm(policy: Any, expert: EpisodeTrace) -> list[float]:
+    """The xy distance (mm) from each anchor ``policy`` latched in its last episode's first frame (its
+    back-projection on the anchor's plane) to the expert's TCP at the same gripper event of that scene."""
+    import torch
+
+    from prowam_model.wam.anchors import backproject
+
+    wam = policy.model.wam
+    if getattr(policy, "_anchor_uv", None) is None:
+        raise ValueError("--anchors: the run has no anchor head, or its policy does not latch the first frame's")
+    with torch.no_grad():
+        world = backproject(policy._anchor_uv, wam.cfg.camera, wam.anchor_height)[0].cpu().numpy()  # (K, 3)
+    n = min(len(world), len(expert.events))
+    return [float(1000.0 * np.linalg.norm(world[k, :2] - np.asarray(expert.events[k].tcp[:2]))) for k in range(n)]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run", type=Path, nargs="?", help="a stage-2 run directory (omit with --expert)")
@@ -122,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[1000, 1001, 1002])
     p.add_argument("--n-action-steps", type=int, default=None, help="a run's actions executed per chunk")
     p.add_argument("--gripper-min-hold", type=int, default=0, help="a run's gripper hold (prowam eval's option)")
+    p.add_argument("--anchors", action="store_true", help="a run's latched anchors against the expert's events")
     p.add_argument("--csv", type=Path, default=None, help="every step's TCP, cube and command")
     args = p.parse_args(argv)
     if (args.run is None) == (not args.expert):
@@ -140,11 +163,23 @@ def main(argv: list[str] | None = None) -> int:
         policy = ProWAMPolicy.from_run(
             args.run, n_action_steps=args.n_action_steps, seed=args.seeds[0], gripper_min_hold=args.gripper_min_hold
         )
+    if args.anchors and args.expert:
+        p.error("--anchors compares a run's anchors with the expert's: give a run")
     rows: list[list[Any]] = []
+    errors: list[list[float]] = []
     for seed in args.seeds:
         tr = trace_episode(env, policy, seed)
         print("\n".join(format_trace(tr)), flush=True)
         rows += tr.rows
+        if args.anchors:
+            from prowam_env import ScriptedExpert
+
+            errors.append(anchor_errors_mm(policy, trace_episode(env, ScriptedExpert(env), seed)))
+            print("  anchors vs the expert's events: " + ", ".join(f"{e:.1f}" for e in errors[-1]) + " mm")
+    if errors:
+        for k in range(min(len(e) for e in errors)):
+            e = np.array([row[k] for row in errors])
+            print(f"anchor {k + 1}: median {np.median(e):.1f} mm, 90% {np.percentile(e, 90):.1f} mm ({len(e)} scenes)")
     if args.csv is not None:
         with args.csv.open("w", newline="") as f:
             w = csv.writer(f)

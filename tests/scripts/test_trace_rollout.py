@@ -43,3 +43,27 @@ def test_a_run_and_the_expert_are_exclusive(capsys: pytest.CaptureFixture[str]) 
     with pytest.raises(SystemExit):
         trace_rollout.main(["runs/x", "--expert"])
     assert "not both" in capsys.readouterr().err
+
+
+def test_anchors_on_the_experts_events_are_zero_millimetres_off() -> None:
+    """Identity: anchors at the pixels of the expert's own gripper events, on the planes of their heights,
+    back-project onto those events (and one 10 mm off along x reads 10 mm)."""
+    from types import SimpleNamespace
+
+    import torch
+    from wam_helpers import sample_camera
+
+    env = make_env("prowam/RoundTrip-v0", {}).unwrapped
+    tr = trace_rollout.trace_episode(env, ScriptedExpert(env), seed=1001)
+    tcp = np.array([e.tcp for e in tr.events])  # (4, 3)
+    cam = sample_camera()
+    shifted = tcp.copy()
+    shifted[2, 0] += 0.010
+    uv, visible = cam.project(shifted)
+    assert visible.all()
+    wam = SimpleNamespace(cfg=SimpleNamespace(camera=cam), anchor_height=torch.tensor(tcp[:, 2]))
+    policy = SimpleNamespace(model=SimpleNamespace(wam=wam), _anchor_uv=torch.tensor(uv)[None])
+    errors = trace_rollout.anchor_errors_mm(policy, tr)
+    assert errors == pytest.approx([0.0, 0.0, 10.0, 0.0], abs=1e-3)
+    with pytest.raises(ValueError, match="no anchor head"):
+        trace_rollout.anchor_errors_mm(SimpleNamespace(model=policy.model, _anchor_uv=None), tr)
