@@ -186,6 +186,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--n-action-steps", type=int, help="prowam rows: actions executed per chunk (default the run's)")
+    p.add_argument(
+        "--gripper-min-hold",
+        type=int,
+        default=0,
+        metavar="N",
+        help="ProWAM rows in the anchor frame: roll out with ProWAMPolicy(gripper_min_hold=N) (prowam eval's "
+        "--gripper-min-hold) into closed_loop*_holdN.json, beside the rollouts without it; the LeRobot rows "
+        "are rolled out as they are",
+    )
     return p.parse_args(argv)
 
 
@@ -378,17 +387,25 @@ def offline_row(args: argparse.Namespace, run: Path, out: Path) -> dict[str, Any
     return json.loads(path.read_text())
 
 
-def closed_loop_file(out: Path, env_id: str) -> Path:
-    """OUT/<row>/closed_loop.json for the sample task, closed_loop_<env>.json for any other env."""
+def closed_loop_file(out: Path, env_id: str, hold: int = 0) -> Path:
+    """OUT/<row>/closed_loop.json for the sample task, closed_loop_<env>.json for any other env; with a
+    gripper hold of N ticks, closed_loop[_<env>]_holdN.json."""
     import prowam_env
 
+    suffix = f"_hold{hold}" if hold else ""
     if env_id == prowam_env.ENV_ID:
-        return out / "closed_loop.json"
-    return out / f"closed_loop_{re.sub(r'[^A-Za-z0-9.-]+', '_', env_id)}.json"
+        return out / f"closed_loop{suffix}.json"
+    return out / f"closed_loop_{re.sub(r'[^A-Za-z0-9.-]+', '_', env_id)}{suffix}.json"
+
+
+def row_hold(args: argparse.Namespace, row: str) -> int:
+    """The gripper hold a row is rolled out with: ``--gripper-min-hold`` for the ProWAM rows, 0 for LeRobot's."""
+    return int(getattr(args, "gripper_min_hold", 0) or 0) if row in ALL_WAM_ROWS else 0
 
 
 def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env_id: str) -> dict[str, Any]:
-    path = closed_loop_file(out, env_id)
+    hold = row_hold(args, row)
+    path = closed_loop_file(out, env_id, hold)
     if path.is_file():
         return json.loads(path.read_text())
     from prowam_env.rollout import rollout
@@ -397,7 +414,9 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env
     if row in ALL_WAM_ROWS:
         from prowam_model.wam.policy import ProWAMPolicy
 
-        policy: Any = ProWAMPolicy.from_run(model, n_action_steps=args.n_action_steps, seed=args.seed)
+        policy: Any = ProWAMPolicy.from_run(
+            model, n_action_steps=args.n_action_steps, seed=args.seed, gripper_min_hold=hold
+        )
         params = sum(p.numel() for p in policy.model.wam.parameters() if p.requires_grad)
     else:
         from prowam_env.lerobot_policy import LeRobotPolicy
@@ -414,16 +433,17 @@ def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env
         getattr(policy, "close", lambda: None)()  # a ProWAM policy's background sampler, if any
     result["trainable_parameters"] = int(params)
     result["env"], result["env_kwargs"] = env_id, env_kwargs
+    result["gripper_min_hold"] = hold
     _write_json(path, result)
     return result
 
 
-def recorded(out: Path, name: str, envs: list[str]) -> bool:
+def recorded(out: Path, name: str, envs: list[str], hold: int = 0) -> bool:
     """Whether OUT/<row> holds the row's record: its closed-loop result in every env (and, for a ProWAM
     row, its offline metrics). A recorded row is finished without its checkpoints: the record
     (``RECORD_FILES``) is what the table reads, so a table can go on from records kept elsewhere."""
     offline = name not in ALL_WAM_ROWS or (out / "offline.json").is_file()
-    return offline and all(closed_loop_file(out, e).is_file() for e in envs)
+    return offline and all(closed_loop_file(out, e, hold).is_file() for e in envs)
 
 
 # A row's record: what the table reads of a finished row (a few kB; the checkpoints are not needed).
@@ -535,7 +555,7 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out / name
         batch = wam_train.batch_size if name in ALL_WAM_ROWS else args.lerobot_batch_size
         steps = math.ceil(samples / batch)
-        done = recorded(out, name, envs)
+        done = recorded(out, name, envs, row_hold(args, name))
         if args.report or done:
             if not done:
                 pending.append(name)
@@ -555,6 +575,8 @@ def main(argv: list[str] | None = None) -> int:
             if name in ALL_WAM_ROWS
             else " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
         )
+        if row_hold(args, name):
+            flags = f"{flags} gripper_min_hold={row_hold(args, name)}".strip()
         wall = (
             json.loads((out / "train_time.json").read_text())["total_s"] if (out / "train_time.json").is_file() else 0.0
         )

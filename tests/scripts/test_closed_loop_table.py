@@ -268,3 +268,24 @@ def test_every_rows_stage_2_trains_with_the_recipes_options(stage1: tuple[Path, 
         chunk = ProWAMPolicy.from_run(run, seed=0).act(obs, info["task"])
         assert chunk.shape[1] == 8 and np.isfinite(chunk).all(), name
     env.close()
+
+
+def test_a_gripper_hold_has_its_own_closed_loop_files_for_the_prowam_rows_only(tmp_path: Path) -> None:
+    from argparse import Namespace
+
+    assert closed_loop_table.closed_loop_file(tmp_path, "prowam/PickPlace-v0", 20).name == "closed_loop_hold20.json"
+    assert (
+        closed_loop_table.closed_loop_file(tmp_path, "prowam/RoundTrip-v0", 20).name
+        == "closed_loop_prowam_RoundTrip-v0_hold20.json"
+    )
+    assert closed_loop_table.closed_loop_file(tmp_path, "prowam/RoundTrip-v0").name == (
+        "closed_loop_prowam_RoundTrip-v0.json"
+    )
+    args = Namespace(gripper_min_hold=20)
+    assert closed_loop_table.row_hold(args, "joint") == 20 and closed_loop_table.row_hold(args, "act") == 0
+    row = tmp_path / "joint"
+    row.mkdir()
+    (row / "offline.json").write_text("{}")
+    (row / "closed_loop_prowam_RoundTrip-v0.json").write_text("{}")
+    assert closed_loop_table.recorded(row, "joint", ["prowam/RoundTrip-v0"])
+    assert not closed_loop_table.recorded(row, "joint", ["prowam/RoundTrip-v0"], 20)  # rolled out again with it
