@@ -11,7 +11,9 @@
 # 3. scripts/closed_loop_table.py: every row of ROWS trained at the same budget (3000 x 32 samples,
 #    configs/wam_multi_step.toml for the ProWAM rows) on stage 1's training episodes and rolled out on
 #    30 unseen scenes (reset seeds 1000..1029) of the task's env, into runs/TASK/table; each finished
-#    row's record (a few kB) is copied to docs/results/TASK/, and rows recorded there are not run again.
+#    row's record (a few kB) is copied to docs/results/TASK/, and rows recorded there are not run again;
+#    then the ProWAM rows are rolled out once more with the gripper hold of 20 ticks (--gripper-min-hold
+#    20: half the shortest gripper state of the demonstrations), into closed_loop_*_hold20.json.
 # Every step is skipped when its output is there, and the table resumes its rows, so rerunning the
 # command after an interruption goes on where it stopped. Hours on 2 cores: steps 1 and 2 take tens of
 # minutes (the probe's cross-validation alone several), then 25 to 45 minutes a row.
@@ -58,6 +60,8 @@ mkdir -p "$root/table"
 for rec in docs/results/"$task"/*/; do
   if [ -d "$rec" ] && [ ! -e "$root/table/$(basename "$rec")" ]; then cp -r "$rec" "$root/table/"; fi
 done
-"$py" scripts/closed_loop_table.py "$root/dataset" --progress "$root/progress" --out "$root/table" \
-  --wam-config configs/wam_multi_step.toml --env "$env_id" --episodes 30 --seed 1000 \
-  --rows "$rows" --records "docs/results/$task"
+for hold in 0 20; do
+  "$py" scripts/closed_loop_table.py "$root/dataset" --progress "$root/progress" --out "$root/table" \
+    --wam-config configs/wam_multi_step.toml --env "$env_id" --episodes 30 --seed 1000 \
+    --rows "$rows" --records "docs/results/$task" --gripper-min-hold "$hold"
+done
