@@ -400,7 +400,7 @@ def closed_loop_file(out: Path, env_id: str, hold: int = 0) -> Path:
 
 def row_hold(args: argparse.Namespace, row: str) -> int:
     """The gripper hold a row is rolled out with: ``--gripper-min-hold`` for the ProWAM rows, 0 for LeRobot's."""
-    return int(getattr(args, "gripper_min_hold", 0) or 0) if row in ALL_WAM_ROWS else 0
+    return int(args.gripper_min_hold) if row in ALL_WAM_ROWS else 0
 
 
 def evaluate_row(args: argparse.Namespace, row: str, model: Path, out: Path, env_id: str) -> dict[str, Any]:
@@ -575,8 +575,8 @@ def main(argv: list[str] | None = None) -> int:
             if name in ALL_WAM_ROWS
             else " ".join(f.removeprefix("--policy.") for f in LEROBOT_ROWS[name][1:])
         )
-        if row_hold(args, name):
-            flags = f"{flags} gripper_min_hold={row_hold(args, name)}".strip()
+        if hold := row_hold(args, name):
+            flags = f"{flags} gripper_min_hold={hold}".strip()
         wall = (
             json.loads((out / "train_time.json").read_text())["total_s"] if (out / "train_time.json").is_file() else 0.0
         )
