@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if (args.run is None) == (not args.expert):
         p.error("give a run directory or --expert (not both)")
+    if args.anchors and args.expert:
+        p.error("--anchors compares a run's anchors with the expert's: give a run")
 
     from prowam_model.wam.closed_loop import make_env
 
@@ -163,8 +165,6 @@ def main(argv: list[str] | None = None) -> int:
         policy = ProWAMPolicy.from_run(
             args.run, n_action_steps=args.n_action_steps, seed=args.seeds[0], gripper_min_hold=args.gripper_min_hold
         )
-    if args.anchors and args.expert:
-        p.error("--anchors compares a run's anchors with the expert's: give a run")
     rows: list[list[Any]] = []
     errors: list[list[float]] = []
     for seed in args.seeds:

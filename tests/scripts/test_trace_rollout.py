@@ -43,6 +43,9 @@ def test_a_run_and_the_expert_are_exclusive(capsys: pytest.CaptureFixture[str]) 
     with pytest.raises(SystemExit):
         trace_rollout.main(["runs/x", "--expert"])
     assert "not both" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        trace_rollout.main(["--expert", "--anchors"])
+    assert "give a run" in capsys.readouterr().err
 
 
 def test_anchors_on_the_experts_events_are_zero_millimetres_off() -> None:
