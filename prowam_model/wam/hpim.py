@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from prowam_data.tomlconfig import from_table, to_table
@@ -112,7 +113,12 @@ def layer_schedule(num_layers: int, psi: float, delta: float, nu: float, uniform
 
 
 class _Attn(nn.Module):
-    """Multi-head attention with pre-LayerNorm on the queries and keys."""
+    """Multi-head attention with pre-LayerNorm on the queries and keys.
+
+    The weights are ``nn.MultiheadAttention``'s (state-dict keys unchanged); the forward pass is its
+    math written out (one projection per role, one SDPA call, no dropout), which skips the module's
+    per-call argument checks: these attentions are small, and run at every layer of every Euler step.
+    ``kv`` may be given as ``project_kv``'s keys and values, computed once for several queries."""
 
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
@@ -120,10 +126,27 @@ class _Attn(nn.Module):
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
 
-    def forward(self, q: Tensor, kv: Tensor, key_padding_mask: Tensor | None = None) -> Tensor:
+    def project_kv(self, kv: Tensor) -> tuple[Tensor, Tensor]:
+        """Keys and values (B, H, N, d_h) of the key/value tokens ``kv`` (B, N, D)."""
+        d, h = self.attn.embed_dim, self.attn.num_heads
+        w, bias = self.attn.in_proj_weight, self.attn.in_proj_bias
         kv_n = self.norm_kv(kv)
-        out, _ = self.attn(self.norm_q(q), kv_n, kv_n, key_padding_mask=key_padding_mask, need_weights=False)
-        return out
+        b, n, _ = kv_n.shape
+        k = F.linear(kv_n, w[d : 2 * d], bias[d : 2 * d]).view(b, n, h, d // h).transpose(1, 2)  # (B, H, N, dh)
+        v = F.linear(kv_n, w[2 * d :], bias[2 * d :]).view(b, n, h, d // h).transpose(1, 2)  # (B, H, N, dh)
+        return k, v
+
+    def forward(self, q: Tensor, kv: Tensor | tuple[Tensor, Tensor], key_padding_mask: Tensor | None = None) -> Tensor:
+        """q (B, Nq, D) attends to ``kv`` (B, N, D) or its ``project_kv``; ``key_padding_mask`` (B, N), True =
+        ignore (a row keeps at least one key)."""
+        d, h = self.attn.embed_dim, self.attn.num_heads
+        k, v = self.project_kv(kv) if isinstance(kv, Tensor) else kv
+        b, nq, _ = q.shape
+        qp = F.linear(self.norm_q(q), self.attn.in_proj_weight[:d], self.attn.in_proj_bias[:d])
+        qh = qp.view(b, nq, h, d // h).transpose(1, 2)  # (B, H, Nq, dh)
+        mask = None if key_padding_mask is None else ~key_padding_mask[:, None, None, :]  # True = attend
+        out = F.scaled_dot_product_attention(qh, k, v, attn_mask=mask).transpose(1, 2).reshape(b, nq, d)
+        return self.attn.out_proj(out)
 
 
 class GlobalGate(nn.Module):
@@ -186,11 +209,19 @@ class LocalRelevance(nn.Module):
         self.self_attn = _Attn(d, cfg.heads)
         self.mlp = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d), nn.GELU(), nn.Linear(d, 1))
 
-    def forward(self, h_future: Tensor, z: Tensor) -> Tensor:
-        """omega (B, F) from the layer's future-latent states (B, F, D_v) and Z_t (B, P, D_p)."""
+    def progress_kv(self, z: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The keys and values of Z_t (B, P, D_p) in the cross-attention U (None without it): the same at
+        every Euler step of a chunk, so a sampler computes them once."""
+        if self.cross is None or self.proj_z is None:
+            return None
+        return self.cross.project_kv(self.proj_z(z))
+
+    def forward(self, h_future: Tensor, z: Tensor, z_kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """omega (B, F) from the layer's future-latent states (B, F, D_v) and Z_t (B, P, D_p) (or
+        ``progress_kv(Z_t)``, ``z_kv``)."""
         h = self.proj_v(h_future)  # (B, F, d)
         if self.cross is not None and self.proj_z is not None:
-            h = h + self.cross(h, self.proj_z(z))  # H_bar = H_v + U
+            h = h + self.cross(h, self.proj_z(z) if z_kv is None else z_kv)  # H_bar = H_v + U
         r = h + self.self_attn(h, h)  # R
         rho = self.mlp(r)[..., 0]  # (B, F)
         return rho.shape[-1] * rho.softmax(dim=-1)  # omega, mean 1 over f
@@ -245,11 +276,18 @@ class HPIM(nn.Module):
             return torch.sigmoid(logit)
         return torch.full((batch,), 1.0 if self.cfg.gate == "one" else 0.0, device=device)
 
-    def omega(self, layer: int, h_future: Tensor, z: Tensor) -> Tensor:
+    def progress_kv(self, z: Tensor) -> list[tuple[Tensor, Tensor] | None] | None:
+        """Every layer's ``LocalRelevance.progress_kv(z)``, for the Euler steps of one chunk (None without
+        a learned relevance)."""
+        return None if self.relevance is None else [rel.progress_kv(z) for rel in self.relevance]
+
+    def omega(
+        self, layer: int, h_future: Tensor, z: Tensor, z_kv: list[tuple[Tensor, Tensor] | None] | None = None
+    ) -> Tensor:
         """omega^l (B, F); all ones for the "uniform" relevance ablation."""
         if self.relevance is None:
             return h_future.new_ones(h_future.shape[:2])
-        return self.relevance[layer](h_future, z)
+        return self.relevance[layer](h_future, z, None if z_kv is None else z_kv[layer])
 
     def beta(self, layer: int, omega: Tensor, d: Tensor) -> Tensor:
         """beta^l = eta_l [(1 - d_t) + d_t omega^l], (B, F)."""
@@ -260,14 +298,23 @@ class HPIM(nn.Module):
         return torch.log(self.beta(layer, self.omega(layer, h_future, z), d) + self.cfg.eps)
 
 
+def mask_bias(allowed: Tensor) -> Tensor:
+    """The attention mask as an additive bias, (B or 1, 1, L, L) float32: 0 where ``allowed`` ((L, L) or
+    (B, L, L)), -inf where masked."""
+    mask = allowed if allowed.dim() == 3 else allowed[None]  # (B or 1, L, L)
+    bias = torch.zeros(mask.shape[0], 1, *mask.shape[1:], dtype=torch.float32, device=allowed.device)
+    return bias.masked_fill(~mask[:, None], float("-inf"))
+
+
 def modulation_bias(
-    allowed: Tensor,
+    allowed: Tensor | None,
     log_beta: Tensor | None,
     rows: slice,
     cols: slice,
     visual_cols: slice | None = None,
     path: str = "action_future",
     log_eta: Tensor | None = None,
+    base: Tensor | None = None,
 ) -> Tensor:
     """The additive attention bias of one layer, (B, 1, L, L): 0 where ``allowed`` ((L, L) or (B, L, L)),
     -inf where masked, plus log(beta + eps) (B, F) on [rows, cols] (action queries x future keys).
@@ -275,16 +322,21 @@ def modulation_bias(
     ``path="all_future"`` adds it on every query row that may see the future keys;
     ``path="action_visual"`` also scales the action -> current-frame keys (``visual_cols``) by
     ``log_eta`` (B,), log(eta_l + eps), the layer coefficient with omega = 1 there.
+    ``base``, ``mask_bias(allowed)`` computed once (or the block of its rows a caller needs, with
+    ``rows`` counted inside it), replaces ``allowed``: the mask of one chunk is the same at every layer
+    and Euler step. The result is the same either way: 0 + x = x where allowed, -inf + x = -inf elsewhere.
     """
-    mask = allowed if allowed.dim() == 3 else allowed[None]  # (B or 1, L, L)
-    b = mask.shape[0] if log_beta is None else log_beta.shape[0]
-    dtype = torch.float32 if log_beta is None else log_beta.dtype
-    bias = torch.zeros(b, 1, *mask.shape[1:], dtype=dtype, device=allowed.device)  # (B, 1, L, L)
-    if log_beta is not None:
-        if path == "all_future":
-            bias[:, 0, :, cols] = log_beta[:, None, :]
-        else:
-            bias[:, 0, rows, cols] = log_beta[:, None, :]
-            if path == "action_visual" and visual_cols is not None and log_eta is not None:
-                bias[:, 0, rows, visual_cols] = log_eta[:, None, None]
-    return bias.masked_fill(~mask[:, None], float("-inf"))
+    if base is None:
+        if allowed is None:
+            raise ValueError("modulation_bias needs allowed or base")
+        base = mask_bias(allowed)
+    if log_beta is None:
+        return base
+    bias = base.to(log_beta.dtype).expand(log_beta.shape[0], -1, -1, -1).clone()  # (B, 1, L, L)
+    if path == "all_future":
+        bias[:, 0, :, cols] += log_beta[:, None, :]
+    else:
+        bias[:, 0, rows, cols] += log_beta[:, None, :]
+        if path == "action_visual" and visual_cols is not None and log_eta is not None:
+            bias[:, 0, rows, visual_cols] += log_eta[:, None, None]
+    return bias

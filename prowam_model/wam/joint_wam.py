@@ -30,7 +30,7 @@ from prowam_data.tomlconfig import from_table, to_table
 from prowam_model.wam.anchors import AnchorHead, CameraConfig, anchor_features, anchor_loss, backproject
 from prowam_model.wam.ee_actions import ACTION_SPACES
 from prowam_model.wam.flow import FlowConfig, MaskedMean, RectifiedFlow, local_masked_mean, squared_error
-from prowam_model.wam.hpim import HPIM, HPIMConfig, modulation_bias
+from prowam_model.wam.hpim import HPIM, HPIMConfig, mask_bias, modulation_bias
 from prowam_model.wam.keypoints import SpatialSoftmaxKeypoints
 from prowam_model.wam.latents import (
     LATENTS,
@@ -40,7 +40,7 @@ from prowam_model.wam.latents import (
     PooledPixelLatents,
     sincos_2d,
 )
-from prowam_model.wam.mot import ContextCache, Layout, MoT, joint_mask
+from prowam_model.wam.mot import ContextCache, Layout, MoT, StepModulations, joint_mask
 
 VARIANTS = ("prowam", "no_hpim", "action_only", "joint")
 PROGRESS_SOURCES = ("ss_dtpe", "stateless", "time_only")
@@ -514,10 +514,12 @@ class JointWAM(nn.Module):
         record: dict[str, list[Tensor]] | None = None,
         cache: ContextCache | None = None,
         modulate: bool = True,
+        mods: list[StepModulations] | None = None,
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
         """One network evaluation: noisy future latents (B, F, C) and actions (B, H_a, A) -> velocities.
 
-        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then);
+        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then),
+        and ``mods`` (``MoT.step_modulations`` at this step's flow time) may replace the flow-time embedding;
         ``modulate=False`` drops HPIM's bias (the mask alone), for the attention analysis."""
         b, s, nf = context.shape[0], self.tokens_per_frame, self.cfg.future_frames
         fut = self.latent_in(noisy_future).reshape(b, nf, s, -1) + self.frame_pos[1:] + self.spatial_pos
@@ -525,20 +527,26 @@ class JointWAM(nn.Module):
         h_action = self.action_in(noisy_actions) + self.action_pos  # (B, H_a, D)
         hpim, cfg = self.hpim, self.cfg.hpim
 
+        # with the cache only the future and action rows are computed: their block of the mask is the base
+        base = None if cache is None else cache.row_bias
+        rows = layout.action_rows if cache is None else slice(layout.future, layout.future + layout.action)
+
         def bias_fn(layer: int, h_future: Tensor) -> Tensor:
             if hpim is None or not modulate:
-                return modulation_bias(allowed, None, layout.action_rows, layout.future_cols)
-            omega = hpim.omega(layer, h_future, z)  # (B, F)
+                return modulation_bias(allowed, None, rows, layout.future_cols, base=base)
+            omega = hpim.omega(layer, h_future, z, None if cache is None else cache.progress_kv)  # (B, F)
             if record is not None:
                 record.setdefault("omega", []).append(omega.detach())
             log_beta = torch.log(hpim.beta(layer, omega, d) + cfg.eps)  # (B, F)
             log_eta = torch.log(hpim.eta[layer] + cfg.eps).expand(b)
             return modulation_bias(
-                allowed, log_beta, layout.action_rows, layout.future_cols, layout.current_cols, cfg.path, log_eta
+                allowed, log_beta, rows, layout.future_cols, layout.current_cols, cfg.path, log_eta, base=base
             )
 
         if cache is not None:
-            h_future, h_action = self.mot.forward_cached(h_future, h_action, sigma_v, sigma_a, layout, bias_fn, cache)
+            h_future, h_action = self.mot.forward_cached(
+                h_future, h_action, sigma_v, sigma_a, layout, bias_fn, cache, mods
+            )
             return self.video_head(h_future), self.action_head(h_action), []
         h_video = torch.cat([context, h_future], dim=1)  # (B, C + F, D)
         sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future
@@ -547,11 +555,16 @@ class JointWAM(nn.Module):
         v_act = self.action_head(h_action)  # (B, H_a, A)
         return v_vid, v_act, weights
 
-    def context_cache(self, context: Tensor, layout: Layout, allowed: Tensor) -> ContextCache:
-        """The context's keys and values at every layer, for the Euler steps of one chunk."""
+    def context_cache(self, context: Tensor, layout: Layout, allowed: Tensor, z: Tensor | None = None) -> ContextCache:
+        """The context's keys and values at every layer, for the Euler steps of one chunk (and, given Z_t,
+        those of Z_t in HPIM's relevance branches)."""
         ctx = layout.context_cols
-        bias = modulation_bias(allowed[:, ctx, ctx], None, ctx, ctx)  # (B, 1, C, C): the mask alone
-        return self.mot.cache_context(context, bias)
+        bias = mask_bias(allowed)  # (B or 1, 1, L, L): the mask alone
+        cache = self.mot.cache_context(context, bias[:, :, ctx, ctx])
+        cache.row_bias = bias[:, :, layout.context :]  # (B or 1, 1, F + H_a, L)
+        if z is not None and self.hpim is not None:
+            cache.progress_kv = self.hpim.progress_kv(z)
+        return cache
 
     # -- training -----------------------------------------------------------------------------
 
@@ -662,7 +675,7 @@ class JointWAM(nn.Module):
         z, d, layout, allowed, context, ref = self.sampling_context(batch, anchor_uv)
         x_v = torch.randn(b, layout.future, self.latents.channels, device=dev, generator=generator)
         x_a = torch.randn(b, self.cfg.action_horizon, self.action_dim, device=dev, generator=generator)
-        cache = self.context_cache(context, layout, allowed) if kv_cache else None
+        cache = self.context_cache(context, layout, allowed, z) if kv_cache else None
         known = None
         if action_prefix is not None:
             if action_prefix.shape[0] != b or action_prefix.shape[2] != self.action_dim:
@@ -677,14 +690,16 @@ class JointWAM(nn.Module):
                 known = known - self.reference_shift(ref, x_a.shape[-1])  # into the anchor frame the chunk is in
             eps_known = x_a[:, : known.shape[1]].clone()  # (B, L, A) this sample's noise of the fixed rows
         sigmas, deltas = self.flow.grid(dev)
-        for sigma, delta in zip(sigmas, deltas, strict=True):
+        step_mods = self.mot.step_modulations(sigmas, sigmas) if cache is not None else None
+        for i, (sigma, delta) in enumerate(zip(sigmas, deltas, strict=True)):
             s = sigma.expand(b)
             if known is not None:
                 x_a[:, : known.shape[1]] = (1.0 - sigma) * known + sigma * eps_known
             if perturb_future is not None:
                 x_v = perturb_future(x_v)
+            mods = None if step_mods is None else step_mods[i]
             v_vid, v_act, _ = self.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, record=record,
-                                              cache=cache)  # fmt: skip
+                                              cache=cache, mods=mods)  # fmt: skip
             x_v = self.flow.step(x_v, v_vid, delta)
             x_a = self.flow.step(x_a, v_act, delta)
         if known is not None:

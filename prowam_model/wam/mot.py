@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -112,11 +113,19 @@ class Expert(nn.Module):
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
 
-    def pre(self, x: Tensor, t_emb: Tensor, segments: tuple[int, ...]) -> tuple[Tensor, tuple[Tensor, ...]]:
-        """QKV (B, N, 3D) of the modulated input, and the modulation kept for ``post``.
+    def modulations(self, t_emb: Tensor, segments: tuple[int, ...]) -> tuple[Tensor, ...]:
+        """Shift, scale and gate of attention and FFN, 6 x (B, N, D) (or (B, 1, D) for one segment), from the
+        flow-time embedding ``t_emb`` (B, K, D) of each of the K token segments (lengths ``segments``)."""
+        return tuple(expand_segments(m, segments) for m in self.modulation(t_emb).chunk(6, dim=-1))
 
-        ``t_emb`` (B, K, D) is the flow-time embedding of each of the K token segments (lengths ``segments``)."""
-        mod = tuple(expand_segments(m, segments) for m in self.modulation(t_emb).chunk(6, dim=-1))  # 6 x (B, N, D)
+    def pre(
+        self, x: Tensor, t_emb: Tensor | None, segments: tuple[int, ...], mod: tuple[Tensor, ...] | None = None
+    ) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """QKV (B, N, 3D) of the modulated input, and the modulation kept for ``post``: ``modulations(t_emb,
+        segments)``, or ``mod`` when the caller computed it already (a sampler, once per flow time)."""
+        if mod is None:
+            assert t_emb is not None
+            mod = self.modulations(t_emb, segments)
         h = self.norm1(x) * (1 + mod[1]) + mod[0]
         return self.qkv(h), mod
 
@@ -190,34 +199,51 @@ class MoTLayer(nn.Module):
         self,
         h_future: Tensor,
         h_action: Tensor,
-        emb_future: Tensor,
-        emb_action: Tensor,
+        emb_future: Tensor | None,
+        emb_action: Tensor | None,
         k_context: Tensor,
         v_context: Tensor,
         bias: Tensor,
+        mods: StepModulations | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """The future and action rows against [cached context | future | action] keys; ``bias`` (B, 1, F + Na, L)."""
+        """The future and action rows against [cached context | future | action] keys; ``bias`` (B, 1, F + Na, L).
+        ``mods``: this layer's modulations of the future and action rows at this flow time, when computed once
+        for every Euler step (``MoT.step_modulations``; ``emb_future`` and ``emb_action`` are then unused)."""
         b, nf, d = h_future.shape
-        action_segments = (h_action.shape[1],) if emb_action.shape[1] == 1 else (1,) * h_action.shape[1]
-        qkv_f, mod_f = self.video.pre(h_future, emb_future, (nf,))
-        qkv_a, mod_a = self.action.pre(h_action, emb_action, action_segments)
+        if mods is not None:
+            qkv_f, mod_f = self.video.pre(h_future, None, (nf,), mods[0])
+            qkv_a, mod_a = self.action.pre(h_action, None, (h_action.shape[1],), mods[1])
+        else:
+            assert emb_future is not None and emb_action is not None
+            action_segments = (h_action.shape[1],) if emb_action.shape[1] == 1 else (1,) * h_action.shape[1]
+            qkv_f, mod_f = self.video.pre(h_future, emb_future, (nf,))
+            qkv_a, mod_a = self.action.pre(h_action, emb_action, action_segments)
         q, k, v = self._heads(torch.cat([qkv_f, qkv_a], dim=1))  # (B, H, F + Na, dh)
         k, v = torch.cat([k_context, k], dim=2), torch.cat([v_context, v], dim=2)  # (B, H, L, dh)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias).transpose(1, 2).reshape(b, -1, d)
         return self.video.post(h_future, out[:, :nf], mod_f), self.action.post(h_action, out[:, nf:], mod_a)
 
 
+StepModulations = tuple[tuple[Tensor, ...], tuple[Tensor, ...]]  # one layer's (future, action) adaLN terms
+
+
 @dataclass
 class ContextCache:
-    """Every layer's keys and values of the context rows, (B, H, C, dh) each.
+    """Every layer's keys and values of the context rows, (B, H, C, dh) each, and the mask of the rows
+    that are still sampled.
 
     The context is clean (flow time 0) and attends to itself alone, so its keys and values are the
     same at every Euler step of a chunk: computed once (``MoT.cache_context``), reused by
-    ``MoT.forward_cached`` for the future and action rows.
+    ``MoT.forward_cached`` for the future and action rows. ``row_bias`` (B or 1, 1, F + H_a, L) is the
+    attention mask of those rows as an additive bias (0 / -inf), the base of every layer's bias;
+    ``progress_kv`` what the modulation of the bias needs of the chunk's progress at every layer (HPIM's
+    ``progress_kv``: the keys and values of Z_t in each relevance branch).
     """
 
     keys: list[Tensor]
     values: list[Tensor]
+    row_bias: Tensor | None = None
+    progress_kv: list[Any] | None = None
 
 
 class MoT(nn.Module):
@@ -267,6 +293,20 @@ class MoT(nn.Module):
             values.append(v)
         return ContextCache(keys, values)
 
+    def step_modulations(self, sigma_future: Tensor, sigma_action: Tensor) -> list[list[StepModulations]]:
+        """The adaLN modulations of the future and action rows at S flow times (S,) each, per step and layer
+        (each term (S=1, 1, D), broadcast over the batch): they depend on the flow time alone, so a sampler
+        computes the whole grid's in one pass per layer instead of one per Euler step."""
+        emb_f = self.t_mlp_video(timestep_embedding(sigma_future[:, None], self.dim))  # (S, 1, D)
+        emb_a = self.t_mlp_action(timestep_embedding(sigma_action[:, None], self.dim))  # (S, 1, D)
+        per_layer = [
+            (layer.video.modulations(emb_f, (1,)), layer.action.modulations(emb_a, (1,))) for layer in self.layers
+        ]
+        steps = range(sigma_future.shape[0])
+        return [
+            [(tuple(m[i : i + 1] for m in mf), tuple(m[i : i + 1] for m in ma)) for mf, ma in per_layer] for i in steps
+        ]
+
     def forward_cached(
         self,
         h_future: Tensor,
@@ -276,15 +316,22 @@ class MoT(nn.Module):
         layout: Layout,
         bias_fn: BiasFn,
         cache: ContextCache,
+        mods: list[StepModulations] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """As ``forward`` for the future (B, F, D) and action (B, H_a, D) rows, the context from ``cache``;
-        equal to ``forward``'s future and action outputs (the context never attends to them)."""
-        emb_f = self.t_mlp_video(timestep_embedding(sigma_future[:, None], self.dim))  # (B, 1, D)
-        emb_a = self.t_mlp_action(timestep_embedding(sigma_action[:, None], self.dim))  # (B, 1, D)
-        rows = slice(layout.context, layout.total)
+        equal to ``forward``'s future and action outputs (the context never attends to them).
+
+        ``bias_fn(l, h_future)`` returns the bias of these rows only, (B, 1, F + H_a, L); ``mods`` (one entry
+        per layer, ``step_modulations``) replaces the flow-time embedding of ``sigma_future`` and
+        ``sigma_action``."""
+        emb_f = emb_a = None
+        if mods is None:
+            emb_f = self.t_mlp_video(timestep_embedding(sigma_future[:, None], self.dim))  # (B, 1, D)
+            emb_a = self.t_mlp_action(timestep_embedding(sigma_action[:, None], self.dim))  # (B, 1, D)
         for i, layer in enumerate(self.layers):
-            bias = bias_fn(i, h_future)[:, :, rows]  # (B, 1, F + H_a, L)
+            bias = bias_fn(i, h_future)  # (B, 1, F + H_a, L)
             h_future, h_action = layer.cached_step(
-                h_future, h_action, emb_f, emb_a, cache.keys[i], cache.values[i], bias
-            )
+                h_future, h_action, emb_f, emb_a, cache.keys[i], cache.values[i], bias,
+                None if mods is None else mods[i],
+            )  # fmt: skip
         return h_future, h_action

@@ -9,7 +9,7 @@ import pytest
 import torch
 from wam_helpers import random_batch, random_wam
 
-from prowam_model.wam.hpim import HPIM, HPIMConfig, LocalRelevance, layer_schedule, modulation_bias
+from prowam_model.wam.hpim import HPIM, HPIMConfig, LocalRelevance, _Attn, layer_schedule, mask_bias, modulation_bias
 from prowam_model.wam.joint_wam import gate_loss
 from prowam_model.wam.mot import Layout, MoTLayer, joint_mask, shared_attention
 
@@ -197,3 +197,40 @@ def test_hpim_config_rejects_conflicting_values_naming_both() -> None:
         HPIMConfig(path="everywhere")
     with pytest.raises(ValueError, match="hpim.relevance_width must be one of"):
         HPIMConfig(relevance_width="mot")
+
+
+@pytest.mark.parametrize("path", ["action_future", "all_future", "action_visual"])
+def test_the_bias_from_a_precomputed_mask_is_the_same_bitwise(path: str) -> None:
+    """A sampler builds the mask's bias once per chunk (``mask_bias``) and every layer's bias from it: the
+    result equals the bias built from the boolean mask, bit for bit, also for the sampled rows alone."""
+    torch.manual_seed(3)
+    allowed = joint_mask(LAYOUT)[None].repeat(2, 1, 1)
+    allowed[1, :, 1] = False  # a padded text key in the second sample
+    log_beta, log_eta = torch.randn(2, LAYOUT.future), torch.randn(2)
+    args = (LAYOUT.action_rows, LAYOUT.future_cols, LAYOUT.current_cols, path, log_eta)
+    plain = modulation_bias(allowed, log_beta, *args)
+    assert torch.equal(modulation_bias(None, log_beta, *args, base=mask_bias(allowed)), plain)
+    sampled = slice(LAYOUT.context, LAYOUT.total)  # the future and action rows, what the KV-cached step computes
+    rows = slice(LAYOUT.future, LAYOUT.future + LAYOUT.action)  # the action rows inside that block
+    base_rows = mask_bias(allowed)[:, :, sampled]
+    rows_only = modulation_bias(None, log_beta, rows, *args[1:], base=base_rows)
+    assert torch.equal(rows_only, plain[:, :, sampled])
+    assert torch.isinf(plain).any() and (plain[:, 0, LAYOUT.action_rows, LAYOUT.future_cols] != 0).all()
+    with pytest.raises(ValueError, match="needs allowed or base"):
+        modulation_bias(None, log_beta, *args)
+
+
+def test_the_written_out_attention_equals_torch_multihead_attention() -> None:
+    """``_Attn`` keeps ``nn.MultiheadAttention``'s weights but not its forward: the same output, with a key
+    padding mask and with keys and values projected once (``project_kv``)."""
+    torch.manual_seed(5)
+    attn = _Attn(16, 2)
+    q, kv = torch.randn(3, 5, 16), torch.randn(3, 7, 16)
+    pad = torch.zeros(3, 7, dtype=torch.bool)
+    pad[1, 4:] = True
+    kv_n = attn.norm_kv(kv)
+    expected, _ = attn.attn(attn.norm_q(q), kv_n, kv_n, key_padding_mask=pad, need_weights=False)
+    torch.testing.assert_close(attn(q, kv, key_padding_mask=pad), expected, rtol=0, atol=1e-6)
+    torch.testing.assert_close(attn(q, attn.project_kv(kv)), attn(q, kv), rtol=0, atol=0)
+    other = attn(q, kv)
+    assert (other - expected).abs().max() > 1e-3  # the mask matters: the comparison can fail
