@@ -8,7 +8,7 @@ same run and episodes:
 - ``sync``: KV cache, the run's Euler steps, a replanning tick samples the chunk itself;
 - ``sync-K``: the same with K Euler steps (``--euler-steps``, default 5 and 3);
 - ``async``: KV cache, the next chunk sampled in a background thread ``--async-lead`` ticks early
-  (``--async-euler-steps``, default the run's and 5).
+  (default 1 and 2; ``--async-euler-steps``, default the run's and 5).
 
 Three kinds of tick are reported apart: an episode's first (it samples the first chunk itself in
 every mode: there is no earlier observation to start from, and the robot is at rest), the other
@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--euler-steps", type=int, nargs="*", default=[5, 3], help="fewer Euler steps to time")
-    p.add_argument("--async-lead", type=int, default=2, help="ticks ahead the asynchronous mode starts a chunk")
+    p.add_argument("--async-lead", type=int, nargs="*", default=[1, 2],
+                   help="ticks ahead the asynchronous mode starts a chunk (one setting each)")  # fmt: skip
     p.add_argument("--async-euler-steps", type=int, nargs="*", default=[0, 5],
                    help="Euler steps of the asynchronous settings (0: the run's)")  # fmt: skip
     args = p.parse_args(argv)
@@ -106,9 +107,10 @@ def main(argv: list[str] | None = None) -> int:
           f"torch threads {torch.get_num_threads()}")  # fmt: skip
     settings: list[tuple[str, dict[str, Any]]] = [("uncached", {"kv_cache": False}), ("sync", {})]
     settings += [(f"sync-{k}", {"euler_steps": k}) for k in args.euler_steps]
-    for k in args.async_euler_steps:
-        steps = {"euler_steps": k} if k else {}
-        settings += [(f"async-{k or 'run'} (lead {args.async_lead})", {"async_lead": args.async_lead, **steps})]
+    for lead in args.async_lead:
+        for k in args.async_euler_steps:
+            steps = {"euler_steps": k} if k else {}
+            settings += [(f"async-{k or 'run'} (lead {lead})", {"async_lead": lead, **steps})]
     for name, kwargs in settings:
         policy = ProWAMPolicy.from_run(args.run, device=args.device, **kwargs)
         ticks = measure(policy, args.ticks, args.device, real_time=True)
