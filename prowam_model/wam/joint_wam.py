@@ -544,9 +544,7 @@ class JointWAM(nn.Module):
             )
 
         if cache is not None:
-            h_future, h_action = self.mot.forward_cached(
-                h_future, h_action, sigma_v, sigma_a, layout, bias_fn, cache, mods
-            )
+            h_future, h_action = self.mot.forward_cached(h_future, h_action, sigma_v, sigma_a, bias_fn, cache, mods)
             return self.video_head(h_future), self.action_head(h_action), []
         h_video = torch.cat([context, h_future], dim=1)  # (B, C + F, D)
         sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future

@@ -313,7 +313,6 @@ class MoT(nn.Module):
         h_action: Tensor,
         sigma_future: Tensor,
         sigma_action: Tensor,
-        layout: Layout,
         bias_fn: BiasFn,
         cache: ContextCache,
         mods: list[StepModulations] | None = None,
