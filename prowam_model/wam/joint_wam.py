@@ -518,9 +518,12 @@ class JointWAM(nn.Module):
     ) -> tuple[Tensor, Tensor, list[Tensor]]:
         """One network evaluation: noisy future latents (B, F, C) and actions (B, H_a, A) -> velocities.
 
-        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then),
-        and ``mods`` (``MoT.step_modulations`` at this step's flow time) may replace the flow-time embedding;
-        ``modulate=False`` drops HPIM's bias (the mask alone), for the attention analysis."""
+        With ``cache`` (``context_cache``) the context rows are not recomputed (no attention weights then), and
+        ``mods`` (``MoT.step_modulations`` at this step's flow time, one for the batch) is needed instead of the
+        flow-time embedding of ``sigma_v`` and ``sigma_a``; ``modulate=False`` drops HPIM's bias (the mask alone),
+        for the attention analysis."""
+        if cache is not None and mods is None:
+            raise ValueError("velocities with a context cache needs mods (MoT.step_modulations at this flow time)")
         b, s, nf = context.shape[0], self.tokens_per_frame, self.cfg.future_frames
         fut = self.latent_in(noisy_future).reshape(b, nf, s, -1) + self.frame_pos[1:] + self.spatial_pos
         h_future = fut.reshape(b, nf * s, -1)  # (B, F, D)
@@ -544,7 +547,8 @@ class JointWAM(nn.Module):
             )
 
         if cache is not None:
-            h_future, h_action = self.mot.forward_cached(h_future, h_action, sigma_v, sigma_a, bias_fn, cache, mods)
+            assert mods is not None
+            h_future, h_action = self.mot.forward_cached(h_future, h_action, bias_fn, cache, mods)
             return self.video_head(h_future), self.action_head(h_action), []
         h_video = torch.cat([context, h_future], dim=1)  # (B, C + F, D)
         sig_v = torch.stack([sigma_v.new_zeros(b), sigma_v], dim=1)  # (B, 2): clean context, noisy future
@@ -688,7 +692,7 @@ class JointWAM(nn.Module):
                 known = known - self.reference_shift(ref, x_a.shape[-1])  # into the anchor frame the chunk is in
             eps_known = x_a[:, : known.shape[1]].clone()  # (B, L, A) this sample's noise of the fixed rows
         sigmas, deltas = self.flow.grid(dev)
-        step_mods = self.mot.step_modulations(sigmas, sigmas) if cache is not None else None
+        step_mods = self.mot.step_modulations(sigmas, sigmas) if cache is not None else None  # S x layers
         for i, (sigma, delta) in enumerate(zip(sigmas, deltas, strict=True)):
             s = sigma.expand(b)
             if known is not None:

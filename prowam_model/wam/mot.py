@@ -199,25 +199,17 @@ class MoTLayer(nn.Module):
         self,
         h_future: Tensor,
         h_action: Tensor,
-        emb_future: Tensor | None,
-        emb_action: Tensor | None,
         k_context: Tensor,
         v_context: Tensor,
         bias: Tensor,
-        mods: StepModulations | None = None,
+        mods: StepModulations,
     ) -> tuple[Tensor, Tensor]:
-        """The future and action rows against [cached context | future | action] keys; ``bias`` (B, 1, F + Na, L).
-        ``mods``: this layer's modulations of the future and action rows at this flow time, when computed once
-        for every Euler step (``MoT.step_modulations``; ``emb_future`` and ``emb_action`` are then unused)."""
+        """The future and action rows against [cached context | future | action] keys; ``bias`` (B, 1, F + Na, L);
+        ``mods``: this layer's modulations of the future and action rows at this flow time
+        (``MoT.step_modulations``)."""
         b, nf, d = h_future.shape
-        if mods is not None:
-            qkv_f, mod_f = self.video.pre(h_future, None, (nf,), mods[0])
-            qkv_a, mod_a = self.action.pre(h_action, None, (h_action.shape[1],), mods[1])
-        else:
-            assert emb_future is not None and emb_action is not None
-            action_segments = (h_action.shape[1],) if emb_action.shape[1] == 1 else (1,) * h_action.shape[1]
-            qkv_f, mod_f = self.video.pre(h_future, emb_future, (nf,))
-            qkv_a, mod_a = self.action.pre(h_action, emb_action, action_segments)
+        qkv_f, mod_f = self.video.pre(h_future, None, (nf,), mods[0])
+        qkv_a, mod_a = self.action.pre(h_action, None, (h_action.shape[1],), mods[1])
         q, k, v = self._heads(torch.cat([qkv_f, qkv_a], dim=1))  # (B, H, F + Na, dh)
         k, v = torch.cat([k_context, k], dim=2), torch.cat([v_context, v], dim=2)  # (B, H, L, dh)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias).transpose(1, 2).reshape(b, -1, d)
@@ -311,26 +303,17 @@ class MoT(nn.Module):
         self,
         h_future: Tensor,
         h_action: Tensor,
-        sigma_future: Tensor,
-        sigma_action: Tensor,
         bias_fn: BiasFn,
         cache: ContextCache,
-        mods: list[StepModulations] | None = None,
+        mods: list[StepModulations],
     ) -> tuple[Tensor, Tensor]:
         """As ``forward`` for the future (B, F, D) and action (B, H_a, D) rows, the context from ``cache``;
         equal to ``forward``'s future and action outputs (the context never attends to them).
 
-        ``bias_fn(l, h_future)`` returns the bias of these rows only, (B, 1, F + H_a, L); ``mods`` (one entry
-        per layer, ``step_modulations``) replaces the flow-time embedding of ``sigma_future`` and
-        ``sigma_action``."""
-        emb_f = emb_a = None
-        if mods is None:
-            emb_f = self.t_mlp_video(timestep_embedding(sigma_future[:, None], self.dim))  # (B, 1, D)
-            emb_a = self.t_mlp_action(timestep_embedding(sigma_action[:, None], self.dim))  # (B, 1, D)
+        ``bias_fn(l, h_future)`` returns the bias of these rows only, (B, 1, F + H_a, L); ``mods`` holds each
+        layer's modulations at this step's flow time (one entry of ``step_modulations``: one flow time for the
+        whole batch, as a sampler has)."""
         for i, layer in enumerate(self.layers):
             bias = bias_fn(i, h_future)  # (B, 1, F + H_a, L)
-            h_future, h_action = layer.cached_step(
-                h_future, h_action, emb_f, emb_a, cache.keys[i], cache.values[i], bias,
-                None if mods is None else mods[i],
-            )  # fmt: skip
+            h_future, h_action = layer.cached_step(h_future, h_action, cache.keys[i], cache.values[i], bias, mods[i])
         return h_future, h_action

@@ -109,3 +109,22 @@ def test_an_action_prefix_starts_the_chunk_exactly_and_conditions_the_rest() -> 
         wam.sample(batch, action_prefix=torch.zeros(3, 2, 5))
     with pytest.raises(ValueError, match=r"action_prefix length 6 must be in \[1, H_a = 6\)"):
         wam.sample(batch, action_prefix=torch.zeros(3, 6, 3))
+
+
+def test_a_cached_network_evaluation_needs_the_step_modulations() -> None:
+    model = random_wam().eval()
+    batch = random_batch()
+    with torch.inference_mode():
+        z, d, layout, allowed, context, _ = model.sampling_context(batch)
+        cache = model.context_cache(context, layout, allowed, z)
+        b = batch.image.shape[0]
+        x_v = torch.randn(b, layout.future, model.latents.channels)
+        x_a = torch.randn(b, model.cfg.action_horizon, model.action_dim)
+        s = torch.full((b,), 0.6)
+        with pytest.raises(ValueError, match="needs mods"):
+            model.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, cache=cache)
+        mods = model.mot.step_modulations(s[:1], s[:1])[0]
+        cached = model.velocities(context, x_v, x_a, s, s, layout, allowed, z, d, cache=cache, mods=mods)
+        plain = model.velocities(context, x_v, x_a, s, s, layout, allowed, z, d)
+    torch.testing.assert_close(cached[0], plain[0], rtol=0, atol=1e-5)
+    torch.testing.assert_close(cached[1], plain[1], rtol=0, atol=1e-5)
