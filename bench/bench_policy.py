@@ -8,10 +8,12 @@ same run and episodes:
 - ``sync``: KV cache, the run's Euler steps, a replanning tick samples the chunk itself;
 - ``sync-K``: the same with K Euler steps (``--euler-steps``, default 5 and 3);
 - ``async``: KV cache, the next chunk sampled in a background thread ``--async-lead`` ticks early
-  (default 1 and 2; ``--async-euler-steps``, default the run's and 5).
+  (default 1 and 2; ``--async-euler-steps``, default the run's and 5);
+- ``async … hold``: the same, and an episode's first chunk is sampled in the background too while
+  the robot executes the env's ``hold_action()`` for the lead's ticks (``prowam eval --start-hold``).
 
-Three kinds of tick are reported apart: an episode's first (it samples the first chunk itself in
-every mode: there is no earlier observation to start from, and the robot is at rest), the other
+Three kinds of tick are reported apart: an episode's first (without ``hold`` it samples the first
+chunk itself: there is no earlier observation to start from, and the robot is at rest), the other
 ticks that take a new chunk, and the ticks that only pop the queue.
 
 Ticks start every control period, as on a robot (the rest of each period is slept), so the
@@ -56,16 +58,21 @@ class Ticks(NamedTuple):
     other: list[float]  # ticks that pop the queue
 
 
-def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> Ticks:
+def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool, hold: bool = False) -> Ticks:
     """``ticks`` ticks of the env, timed.
 
     ``real_time``: ticks start every control period, as on a robot (the rest of a period is slept), so
-    that a chunk sampled in the background has the time the robot gives it."""
+    that a chunk sampled in the background has the time the robot gives it. ``hold``: every episode
+    starts with ``policy.reset(hold_action=env.hold_action())``."""
     env = gym.make("prowam/PickPlace-v0").unwrapped
     obs, _ = env.reset(seed=0)
-    policy.reset()
+
+    def reset() -> None:
+        policy.reset(hold_action=env.hold_action() if hold else None)
+
+    reset()
     policy.act(obs, env.task)  # warm-up (allocations, first text encoding)
-    policy.reset()
+    reset()
     out = Ticks([], [], [])
     next_tick = time.perf_counter()
     for i in range(ticks):
@@ -84,7 +91,7 @@ def measure(policy: ProWAMPolicy, ticks: int, device: str, real_time: bool) -> T
         obs, _, terminated, truncated, _ = env.step(chunk[0])
         if terminated or truncated:
             obs, _ = env.reset(seed=i)
-            policy.reset()
+            reset()
     env.close()
     return out
 
@@ -105,21 +112,23 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     print(f"machine: {cpu_model()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; "
           f"torch threads {torch.get_num_threads()}")  # fmt: skip
-    settings: list[tuple[str, dict[str, Any]]] = [("uncached", {"kv_cache": False}), ("sync", {})]
-    settings += [(f"sync-{k}", {"euler_steps": k}) for k in args.euler_steps]
+    settings: list[tuple[str, dict[str, Any], bool]] = [("uncached", {"kv_cache": False}, False), ("sync", {}, False)]
+    settings += [(f"sync-{k}", {"euler_steps": k}, False) for k in args.euler_steps]
     for lead in args.async_lead:
         for k in args.async_euler_steps:
             steps = {"euler_steps": k} if k else {}
-            settings += [(f"async-{k or 'run'} (lead {lead})", {"async_lead": lead, **steps})]
-    for name, kwargs in settings:
+            for hold in (False, True):
+                name = f"async-{k or 'run'} (lead {lead}{', hold' if hold else ''})"
+                settings += [(name, {"async_lead": lead, **steps}, hold)]
+    for name, kwargs, hold in settings:
         policy = ProWAMPolicy.from_run(args.run, device=args.device, **kwargs)
-        ticks = measure(policy, args.ticks, args.device, real_time=True)
+        ticks = measure(policy, args.ticks, args.device, real_time=True, hold=hold)
         policy.close()
         steps = kwargs.get("euler_steps", policy.cfg.flow.infer_steps)
         running = ticks.chunk + ticks.other
         worst = max(running)
         print(
-            f"{name:<16} {steps:>2} Euler steps: new-chunk tick median {np.median(ticks.chunk):6.1f} ms "
+            f"{name:<22} {steps:>2} Euler steps: new-chunk tick median {np.median(ticks.chunk):6.1f} ms "
             f"(p90 {np.percentile(ticks.chunk, 90):6.1f}), other ticks median {np.median(ticks.other):5.1f} ms, "
             f"slowest after an episode's first {worst:6.1f} ms = {worst / PERIOD_MS:.0%} of the "
             f"{PERIOD_MS:.1f} ms period; episode's first tick median {np.median(ticks.first):6.1f} ms "

@@ -73,6 +73,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "(0: synchronous)",
     )
     p.add_argument(
+        "--start-hold",
+        action="store_true",
+        help="closed loop, with --async-lead L: sample an episode's first chunk in the background too, while the "
+        "robot holds still for L ticks (the env's hold_action), so that no tick samples a chunk itself",
+    )
+    p.add_argument(
         "--async-inpaint",
         action="store_true",
         help="closed loop, with --async-lead L: fix the next chunk's first L actions to those executed meanwhile "
@@ -216,7 +222,7 @@ def _closed_loop(args: argparse.Namespace) -> int:
             args.run_dir, args.env, n, args.seed, args.out, args.video, args.n_action_steps, args.checkpoint,
             progress=sys.stderr.isatty(), euler_steps=args.euler_steps, async_lead=args.async_lead,
             anchor_latch=not args.relocate_anchors, async_inpaint=args.async_inpaint,
-            gripper_min_hold=args.gripper_min_hold,
+            gripper_min_hold=args.gripper_min_hold, start_hold=args.start_hold,
             env_kwargs=parse_env_kwargs(args.env_kwargs),
         )  # fmt: skip
     except (EnvSetupError, EnvError, PolicyError, ValueError) as err:

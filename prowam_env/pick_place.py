@@ -253,6 +253,12 @@ class PickPlaceEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._frame = self._render_frame()
         return self._observation(), reward, terminated, truncated, self._info()
 
+    def hold_action(self) -> np.ndarray:
+        """The command that keeps the robot where it is: the current arm joints and gripper width as targets
+        (what a policy executes while its first chunk is being computed)."""
+        self._scene()
+        return np.concatenate([self._q[:7], [self._width]]).astype(np.float32)
+
     def render(self) -> np.ndarray:
         """The current RGB frame, uint8 (H, W, 3) (the observation's camera image)."""
         return self._frame.copy()

@@ -118,6 +118,7 @@ def rollout(
     seed: int,
     video_path: Path | None = None,
     progress: bool = False,
+    start_hold: bool = False,
 ) -> RolloutResult:
     """Run ``episodes`` episodes (``env.reset(seed=seed + i)``, ``policy.reset()``, then
     ``policy.act(obs, instruction)[0]`` per step until termination or truncation).
@@ -126,10 +127,15 @@ def rollout(
     ``info["stages"]`` (a dict of booleans by stage name, in order) and ``info["is_success"]`` are
     read when the env reports them (missing ones count as not reached); the stage names are the
     env's ``stages`` attribute, else those of the first reset's ``info["stages"]``, else
-    grasp / transport / place."""
+    grasp / transport / place.
+
+    ``start_hold``: each episode starts with ``policy.reset(hold_action=env.hold_action())`` (the command
+    that keeps the robot where it is), for a policy that computes its first chunk while the robot holds."""
     if episodes < 1:
         raise EnvError(f"episodes must be >= 1, got {episodes}")
     task_env = env.unwrapped
+    if start_hold and not callable(getattr(task_env, "hold_action", None)):
+        raise EnvError(f"start_hold: the env {type(task_env).__name__} has no hold_action() to execute meanwhile")
     action_dim = int(np.prod(env.action_space.shape))  # 8 for prowam/PickPlace-v0
     outcomes: list[EpisodeOutcome] = []
     frames: list[np.ndarray] = []
@@ -139,7 +145,10 @@ def rollout(
         if names is None:
             names = tuple(info.get("stages") or STAGES)
         task = str(getattr(task_env, "task", None) or info.get("task", ""))  # the instruction
-        policy.reset()
+        if start_hold:
+            policy.reset(hold_action=task_env.hold_action())  # type: ignore[call-arg]
+        else:
+            policy.reset()
         record = video_path is not None and i == 0
         if record:
             frames.append(task_env.render())

@@ -63,19 +63,23 @@ def evaluate_closed_loop(
     async_inpaint: bool = False,
     gripper_min_hold: int = 0,
     env_kwargs: dict[str, Any] | None = None,
+    start_hold: bool = False,
 ) -> dict[str, Any]:
     """Roll the policy of ``run`` out for ``episodes`` episodes (seeds seed, seed + 1, ...); writes closed_loop.json."""
     from prowam_env.rollout import rollout
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 for a closed-loop eval, got {episodes}")
+    if start_hold and not async_lead:
+        raise ValueError("--start-hold needs --async-lead L > 0 (the first chunk is sampled in the background)")
     policy = ProWAMPolicy.from_run(
         run, checkpoint, n_action_steps=n_action_steps, seed=seed, euler_steps=euler_steps, async_lead=async_lead,
         anchor_latch=anchor_latch, async_inpaint=async_inpaint, gripper_min_hold=gripper_min_hold,
     )  # fmt: skip
     env = make_env(env_name, env_kwargs)
     try:
-        result = rollout(env.unwrapped, policy, episodes, seed, video_path=video, progress=progress)
+        result = rollout(env.unwrapped, policy, episodes, seed, video_path=video, progress=progress,
+                         start_hold=start_hold)  # fmt: skip
     finally:
         env.close()
         policy.close()
@@ -88,6 +92,7 @@ def evaluate_closed_loop(
         "euler_steps": euler_steps,
         "async_lead": async_lead,
         "async_inpaint": async_inpaint,
+        "start_hold": start_hold,
         "gripper_min_hold": gripper_min_hold,
         "anchor_latch": anchor_latch if policy.cfg.anchors else None,
         "variant": policy.cfg.variant,

@@ -15,7 +15,11 @@ Two speed-ups for real-time control (``bench/bench_policy.py`` measures them):
   the current one runs out, from that tick's observation and Z_t; when it takes over, its first L
   actions (for the ticks already executed from the old chunk) are skipped, as LeRobot's
   asynchronous inference aligns chunks. A tick then waits only if sampling took longer than L
-  control periods. ``async_lead = 0`` (default) samples synchronously. The cores are split while
+  control periods. ``async_lead = 0`` (default) samples synchronously. An episode's first chunk has no
+  earlier observation to start from: by default its first tick samples it; given the env's hold action
+  (``reset(hold_action=...)``, the command that keeps the robot where it is), it is sampled in the
+  background too while the robot holds still for L ticks, and then executed from its first action (the
+  robot has not moved), so no tick samples a chunk itself. The cores are split while
   a chunk is in flight: the sampler thread runs torch on ``sampler_threads`` (default: torch's
   thread count less one, at least one) and the ticks meanwhile on one, since two thread teams
   on the same cores slow both (on 2 cores the switching tick waited 3 to 5 times longer).
@@ -134,8 +138,20 @@ class ProWAMPolicy:
 
     # -- state ----------------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None) -> None:
-        """A new episode: SS-DTPE memory back to Z_{-1}, start-action token next, empty chunk."""
+    def reset(self, seed: int | None = None, hold_action: np.ndarray | None = None) -> None:
+        """A new episode: SS-DTPE memory back to Z_{-1}, start-action token next, empty chunk.
+
+        ``hold_action`` (asynchronous mode; dataset units, (A,)): the command that keeps the robot where it is
+        (``hold_action()`` of the prowam envs). The first tick then starts the episode's first chunk in the
+        background and the first ``async_lead`` ticks execute this command."""
+        if hold_action is not None:
+            if not self.async_lead:
+                raise ValueError("hold_action needs the asynchronous mode (async_lead > 0)")
+            hold_action = np.asarray(hold_action, dtype=np.float32).reshape(-1)
+            a_dim = self.joint_action_norm.mean.shape[0]  # the dataset's action, what act returns
+            if hold_action.shape != (a_dim,) or not np.isfinite(hold_action).all():
+                raise ValueError(f"hold_action must be {a_dim} finite values, got {hold_action.tolist()}")
+        self._hold_action = hold_action
         if self._pending is not None:
             self._pending.result()  # a chunk still being sampled for the previous episode: let it finish
             self._pending = None
@@ -259,6 +275,15 @@ class ProWAMPolicy:
         finally:
             torch.set_num_threads(threads)
 
+    def _submit(self, batch: WAMBatch, skip: int, prefix: torch.Tensor | None) -> None:
+        """Start sampling a chunk in the background thread (asynchronous mode)."""
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="prowam-policy", initializer=torch.set_num_threads,
+                initargs=(self.sampler_threads,),
+            )  # fmt: skip
+        self._pending = self._executor.submit(self._plan, batch, skip, self._state_raw, prefix)
+
     @torch.inference_mode()
     def _act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         enc = self.model.progress.encoder
@@ -268,6 +293,9 @@ class ProWAMPolicy:
         is_first = torch.tensor([self._t == 0], device=self.device)
         t_norm = enc.cfg.normalise_time(torch.tensor([self._t], device=self.device))
         z, self._state = enc.step(image, self._prev_action, is_first, text, tmask, t_norm, self._state)
+        if self._t == 0 and self._hold_action is not None:  # the first chunk in the background; hold meanwhile
+            self._queue = [self._hold_action.copy() for _ in range(self.async_lead)]
+            self._submit(self._batch(image, state, text, tmask, z), skip=0, prefix=None)
         if not self._queue:
             if self._pending is not None:  # asynchronous: the chunk started async_lead ticks ago
                 chunk, self.last_gate, self._queue_model = self._pending.result()
@@ -277,16 +305,11 @@ class ProWAMPolicy:
                 chunk, self.last_gate, self._queue_model = self._plan(batch, 0, self._state_raw)
             self._queue = list(chunk)
         if self.async_lead and len(self._queue) == self.async_lead and self._pending is None:
-            if self._executor is None:
-                self._executor = ThreadPoolExecutor(
-                    max_workers=1, thread_name_prefix="prowam-policy", initializer=torch.set_num_threads,
-                    initargs=(self.sampler_threads,),
-                )  # fmt: skip
             batch = self._batch(image, state, text, tmask, z)  # this tick's inputs; sampled while it executes
             prefix = None
             if self.async_inpaint and self._queue_model is not None:  # the actions executed while it samples
                 prefix = self._queue_model[-self.async_lead :]  # (async_lead, A)
-            self._pending = self._executor.submit(self._plan, batch, self.async_lead, self._state_raw, prefix)
+            self._submit(batch, self.async_lead, prefix)
         if self._gripper_threshold is not None and self.ee is not None:  # the phase the next chunk starts in
             col = self.ee.other_cols[0]
             above = bool(self._queue[0][col] > self._gripper_threshold)

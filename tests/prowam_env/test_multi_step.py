@@ -113,6 +113,14 @@ def test_rollout_reports_the_envs_own_stages_and_the_stack_is_built() -> None:
     assert d["per_episode"][0]["stages"] == [True] * 7
 
 
+def test_hold_action_keeps_the_robot_where_it_is() -> None:
+    env = MultiStepEnv(MultiStepConfig(task="roundtrip"))
+    obs, _ = env.reset(seed=2)
+    for _ in range(4):
+        step = env.step(env.hold_action())[0]
+    np.testing.assert_allclose(step["observation.state"], obs["observation.state"], atol=1e-6)
+
+
 def test_registered_ids_take_config_fields() -> None:
     env = gym.make("prowam/Stack-v0", max_steps=3).unwrapped
     assert isinstance(env, MultiStepEnv) and env.config.task == "stack" and env.config.max_steps == 3

@@ -156,6 +156,21 @@ def test_arm_tracks_the_command_at_the_velocity_limit(env: PickPlaceEnv) -> None
     assert np.allclose(q1[2:7], q0[2:7], atol=1e-6)
 
 
+def test_hold_action_keeps_the_robot_where_it_is(env: PickPlaceEnv) -> None:
+    obs, _ = env.reset(seed=3)
+    q0 = obs[OBS_STATE].copy()
+    hold = env.hold_action()
+    assert hold.shape == env.action_space.shape and hold[7] == pytest.approx(q0[7] + q0[8])
+    for _ in range(5):
+        obs, *_ = env.step(env.hold_action())
+    np.testing.assert_allclose(obs[OBS_STATE], q0, atol=1e-6)
+    env.step(np.append(q0[:7] + 0.05, 0.0))  # moving and closing: the hold is the state reached since
+    q1 = env.step(env.hold_action())[0][OBS_STATE].copy()
+    np.testing.assert_allclose(env.step(env.hold_action())[0][OBS_STATE], q1, atol=1e-6)
+    with pytest.raises(EnvError, match="call reset"):
+        PickPlaceEnv().hold_action()
+
+
 def _reach_then_close(env: PickPlaceEnv, offset: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Drive the TCP (top-down, gripper open) to the cube centre + offset, then command it closed."""
     assert env.scene is not None

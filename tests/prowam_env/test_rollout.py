@@ -102,6 +102,36 @@ def test_cumulative_stage_completion_arithmetic() -> None:
         cumulative_stage_completion([(True,), (True, False)])
 
 
+class HoldRecorder:
+    """Holds still, and records the hold action each episode's reset was given."""
+
+    def __init__(self) -> None:
+        self.holds: list[np.ndarray] = []
+
+    def reset(self, hold_action: np.ndarray) -> None:
+        self.holds.append(hold_action)
+
+    def act(self, observation: Mapping[str, np.ndarray], instruction: str) -> np.ndarray:
+        return self.holds[-1][None]
+
+
+def test_start_hold_passes_each_episodes_hold_action_and_needs_an_env_that_has_one() -> None:
+    env = PickPlaceEnv(PickPlaceConfig(max_steps=5))
+    policy = HoldRecorder()
+    result = rollout(env, policy, episodes=2, seed=4, start_hold=True)
+    assert result.success_rate == 0.0 and len(policy.holds) == 2
+    for seed, hold in zip((4, 5), policy.holds, strict=True):
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_array_equal(hold, env.hold_action())
+        np.testing.assert_array_equal(hold[:7], obs["observation.state"][:7])
+
+    class NoHold(gym.Env):
+        pass
+
+    with pytest.raises(EnvError, match="start_hold: the env NoHold has no hold_action"):
+        rollout(NoHold(), policy, episodes=1, seed=0, start_hold=True)
+
+
 def test_rollout_rejects_bad_policy_output_and_episode_count() -> None:
     env = PickPlaceEnv()
     with pytest.raises(EnvError, match=r"action chunk of shape \(k, 8\), got \(8,\)"):

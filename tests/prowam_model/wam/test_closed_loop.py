@@ -50,3 +50,17 @@ def test_a_run_rolls_out_in_a_multi_step_task_with_its_seven_stages(stage2: Path
     assert m["stage_names"][:3] == ["grasp_1", "transport_1", "place_1"] and m["stage_names"][-1] == "rest"
     assert list(m["stage_completion"]) == [f"S_{k}" for k in range(1, 8)]
     assert m["per_episode"][0]["steps"] == 4 and m["success_rate"] == 0.0
+
+
+def test_start_hold_runs_asynchronously_and_needs_a_lead(
+    stage2: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "hold"
+    args = ["eval", str(stage2), "--env", "prowam/RoundTrip-v0", "--episodes", "1", "--out", str(out),
+            "--env-kwargs", '{"max_steps": 6}', "--start-hold"]  # fmt: skip
+    assert main([*args, "--async-lead", "1"]) == 0
+    m = json.loads((out / "closed_loop.json").read_text())
+    assert m["start_hold"] is True and m["async_lead"] == 1 and m["per_episode"][0]["steps"] == 6
+    capsys.readouterr()
+    assert main(args) != 0
+    assert "--start-hold needs --async-lead L > 0" in capsys.readouterr().err

@@ -66,6 +66,52 @@ def test_every_tick_executes_the_action_planned_for_it(stage2: Path, async_lead:
     assert calls[: len(expected)] == expected
 
 
+@pytest.mark.parametrize("async_lead", [1, 2])
+def test_hold_start_samples_the_first_chunk_in_the_background_while_the_robot_holds(
+    stage2: Path, async_lead: int
+) -> None:
+    """With ``reset(hold_action=...)`` no tick samples a chunk itself: the first chunk is sampled in the
+    background from tick 0's observation while ticks 0 .. L-1 execute the hold action, and it is then
+    executed from its first action; later chunks start L ticks early as before."""
+    import threading
+
+    policy = ProWAMPolicy.from_run(stage2, n_action_steps=2, async_lead=async_lead)  # TINY_W: H_a = 4
+    h_a, a_dim = policy.cfg.action_horizon, policy.model.progress.encoder.action_dim
+    calls: list[tuple[int, str]] = []
+
+    def fake_sample(batch, generator=None, **kwargs):  # noqa: ANN001, ANN202
+        tick = int(round(float(batch.t_norm[0]) * policy.cfg.mean_episode_length))
+        calls.append((tick, threading.current_thread().name))
+        actions = torch.zeros(1, h_a, a_dim)
+        actions[0, :, 0] = tick
+        actions[0, :, 1] = torch.arange(h_a, dtype=torch.float32)
+        return actions, None, torch.zeros(1)
+
+    policy.model.wam.sample = fake_sample  # type: ignore[method-assign]
+    obs = {"observation.images.front": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(9, np.float32)}
+    hold = np.arange(8, dtype=np.float32) / 10
+    instruction = "pick up the red cube and place it on the blue plate"
+    for _episode in range(2):
+        policy.reset(hold_action=hold)
+        for t in range(11):
+            chunk = policy.act(obs, instruction)
+            if t < async_lead:
+                np.testing.assert_array_equal(chunk[0], hold)
+                continue
+            planned_at, index = (round(float(v)) for v in policy.action_norm(chunk[0])[:2])
+            assert planned_at + index + async_lead * (planned_at == 0) == t, (t, planned_at, index)
+    policy.close()
+    assert all(name.startswith("prowam-policy") for _, name in calls)  # none on the caller's thread
+    assert [tick for tick, _ in calls[:4]] == [0] + [async_lead + 2 * k - async_lead for k in (1, 2, 3)]
+    sync = ProWAMPolicy.from_run(stage2, n_action_steps=2)
+    with pytest.raises(ValueError, match="hold_action needs the asynchronous mode"):
+        sync.reset(hold_action=hold)
+    with pytest.raises(ValueError, match="hold_action must be 8 finite values"):
+        policy.reset(hold_action=np.zeros(7))
+    with pytest.raises(ValueError, match="hold_action must be 8 finite values"):
+        policy.reset(hold_action=np.full(8, np.nan))
+
+
 def test_async_lead_must_fit_the_chunk(stage2: Path) -> None:
     with pytest.raises(ValueError, match="async_lead 5 must be in"):
         ProWAMPolicy.from_run(stage2, n_action_steps=4, async_lead=5)
