@@ -3,7 +3,8 @@
 Random weights (no downloads), the pooled-pixel stand-in VAE, and an HPIM-like bias callback
 (one linear per layer on the future-token states -> log(sigmoid + 1e-4)), so the float-bias
 attention path is what gets timed. A training step is forward (L_act + L_vid) + backward +
-AdamW step over the MoT and the callback; an inference chunk is ``--steps`` joint Euler steps.
+AdamW step over the MoT and the callback; an inference chunk is ``--steps`` joint Euler steps,
+timed without and with the KV cache (the current frame and the context computed once per chunk).
 Prints the median time of ``--repeats`` runs after one warm-up, tokens/s (batch x (video +
 action tokens) per forward, times the Euler steps for inference) and peak memory (CUDA
 allocator peak on a GPU, process peak RSS on a CPU). A figure printer, not a test.
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         out["loss"].backward()
         optimizer.step()
 
-    def infer_chunk() -> None:
+    def infer_chunk(kv_cache: bool = True) -> None:
         model.infer_chunk(
             sample["video"][:, :, 0],
             sample["context"],
@@ -152,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             future_bias=bias,
             num_inference_steps=args.steps,
             seed=0,
+            kv_cache=kv_cache,
         )
 
     n_params = sum(p.numel() for p in model.parameters())
@@ -168,11 +170,12 @@ def main(argv: list[str] | None = None) -> int:
     t_train = timed(train_step, device, args.repeats)
     print(f"train step   {t_train:8.3f} s   {batch * tokens / t_train:10.0f} tokens/s   peak {peak_memory(device)}")
     model.eval()
-    t_infer = timed(infer_chunk, device, args.repeats)
-    print(
-        f"infer chunk  {t_infer:8.3f} s   {batch * tokens * args.steps / t_infer:10.0f} tokens/s "
-        f"({args.steps} Euler steps)   peak {peak_memory(device)}"
-    )
+    for kv_cache in (False, True):
+        t_infer = timed(lambda kv=kv_cache: infer_chunk(kv), device, args.repeats)
+        print(
+            f"infer chunk  {t_infer:8.3f} s   {batch * tokens * args.steps / t_infer:10.0f} tokens/s "
+            f"({args.steps} Euler steps, {'KV cache' if kv_cache else 'no cache'})   peak {peak_memory(device)}"
+        )
     return 0
 
 

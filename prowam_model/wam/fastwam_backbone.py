@@ -15,6 +15,9 @@ Mixture-of-Transformers with one shared attention per layer. LeRobot 0.6.1 ships
   variant), appends SS-DTPE's progress tokens to the text context (as LeRobot appends its
   proprio token), and runs LeRobot's flow-matching losses and schedulers with the bias threaded
   through: ``losses`` (L_act, L_vid) and ``infer_chunk`` (joint Euler sampling).
+- ``CurrentFrameCache``: at inference the current frame's rows and the context's cross-attention
+  keys and values are computed once per chunk (``ProWAMMoT.prefill_current``), and each Euler
+  step computes only the future and action rows (``ProWAMMoT.forward_cached``).
 
 Sequence of one MoT layer (B samples, video expert first, as LeRobot concatenates them)::
 
@@ -54,8 +57,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from lerobot.policies.fastwam.configuration_fastwam import default_action_dit_config, default_video_dit_config
-from lerobot.policies.fastwam.wan.modular import ActionDiT, FastWAM, MoT, MoTLayer
-from lerobot.policies.fastwam.wan.video_dit import WanVideoDiT
+from lerobot.policies.fastwam.wan.modular import ActionDiT, FastWAM, MoT, MoTLayer, _apply_block_norm
+from lerobot.policies.fastwam.wan.video_dit import WanVideoDiT, fastwam_masked_attention, modulate
 from torch import Tensor, nn
 
 from prowam_data.tomlconfig import from_table, to_table
@@ -139,6 +142,10 @@ class BiasedMoTLayer(MoTLayer):
         )
 
     def forward(self, mode: str, float_mask: Tensor | None = None, **kwargs: Any):
+        if mode == "current_prefill":
+            return self._forward_current_prefill(**kwargs)
+        if mode == "joint_cached":
+            return self._forward_joint_cached(**kwargs)
         if float_mask is None:
             return super().forward(mode, **kwargs)
         if mode != "joint":
@@ -154,6 +161,121 @@ class BiasedMoTLayer(MoTLayer):
             # SDPA wants a float mask in the query dtype: fp32 when LeRobot upcasts q/k/v.
             attention_mask = self._float_mask.to(dtype=torch.float32 if self.fp32_attention else v_cat.dtype)
         return super()._mixed_attention(q_cat, k_cat, v_cat, attention_mask)
+
+    # -- the KV-cached joint step (ProWAMMoT.prefill_current / forward_cached) -------------------
+
+    def _forward_current_prefill(
+        self, x: Tensor, freqs: Tensor, t_mod: Tensor, contexts: dict[str, Tensor], context_mask: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, dict[str, tuple[Tensor, Tensor]]]:
+        """The current frame's rows alone (they see only themselves): (x_out, K, V, each expert's cross K/V)."""
+        cross = {name: _cross_kv(self.blocks[name], contexts[name]) for name in self.expert_order}
+        q, k, v, residual, gate_msa, shift_mlp, scale_mlp, gate_mlp, _ = self._build_expert_attention_io(
+            "video", x, freqs, t_mod
+        )
+        ones = torch.ones(x.shape[1], x.shape[1], dtype=torch.bool, device=x.device)
+        mixed = MoTLayer._mixed_attention(self, q, k, v, ones)
+        out = _post_block(self.blocks["video"], residual, mixed, gate_msa, shift_mlp, scale_mlp, gate_mlp,
+                          cross["video"], context_mask)  # fmt: skip
+        return out, k, v, cross
+
+    def _forward_joint_cached(
+        self,
+        h_future: Tensor,
+        h_action: Tensor,
+        freqs: dict[str, Tensor],
+        t_mod: dict[str, Tensor],
+        context_mask: dict[str, Tensor],
+        k_current: Tensor,
+        v_current: Tensor,
+        cross: dict[str, tuple[Tensor, Tensor]],
+        rows_mask: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """``_forward_joint`` for the future and action rows, the current frame's K/V and the cross K/V given;
+        ``rows_mask`` (F + H_a, L) boolean or (B, 1, F + H_a, L) float."""
+        io_f = self._build_expert_attention_io("video", h_future, freqs["video"], t_mod["video"])
+        io_a = self._build_expert_attention_io("action", h_action, freqs["action"], t_mod["action"])
+        q = torch.cat([io_f[0], io_a[0]], dim=1)  # (B, F + H_a, D)
+        k = torch.cat([k_current, io_f[1], io_a[1]], dim=1)  # (B, L, D)
+        v = torch.cat([v_current, io_f[2], io_a[2]], dim=1)
+        if rows_mask.is_floating_point():  # as _mixed_attention with a float mask
+            rows_mask = rows_mask.to(dtype=torch.float32 if self.fp32_attention else v.dtype)
+        mixed = MoTLayer._mixed_attention(self, q, k, v, rows_mask)
+        n_f = h_future.shape[1]
+        out = []
+        for name, io, part in (("video", io_f, mixed[:, :n_f]), ("action", io_a, mixed[:, n_f:])):
+            out.append(_post_block(self.blocks[name], io[3], part, *io[4:8], cross[name], context_mask[name]))
+        return out[0], out[1]
+
+
+def _cross_kv(block: nn.Module, context: Tensor) -> tuple[Tensor, Tensor]:
+    """The keys and values of ``block``'s text cross-attention over ``context`` (B, L_ctx, D): the part of
+    LeRobot's ``apply_cross_attention`` that does not depend on the queries."""
+    attn = block.cross_attn
+    b, width = context.shape[0], attn.num_heads * attn.head_dim
+    return attn.norm_k(attn.k(context)).view(b, -1, width), attn.v(context).view(b, -1, width)
+
+
+def _post_block(
+    block: nn.Module,
+    residual: Tensor,
+    mixed: Tensor,
+    gate_msa: Tensor,
+    shift_mlp: Tensor,
+    scale_mlp: Tensor,
+    gate_mlp: Tensor,
+    cross_kv: tuple[Tensor, Tensor],
+    context_mask: Tensor,
+) -> Tensor:
+    """LeRobot's ``MoTLayer._apply_expert_post_block`` (output projection, cross-attention, FFN) with the
+    cross-attention's keys and values given; ``context_mask`` (B, S, L_ctx) for these rows."""
+    x = residual + gate_msa * block.project_self_attention_output(mixed)
+    attn = block.cross_attn
+    h = _apply_block_norm(block, "norm3", x)
+    q = attn.norm_q(attn.q(h)).view(h.shape[0], -1, attn.num_heads * attn.head_dim)
+    k, v = cross_kv
+    ctx = fastwam_masked_attention(q=q, k=k, v=v, num_heads=attn.num_heads, ctx_mask=context_mask.unsqueeze(1),
+                                   fp32_attention=block.fp32_attention)  # fmt: skip
+    x = x + attn.o(ctx.to(dtype=attn.o.weight.dtype))
+    return x + gate_mlp * block.ffn(modulate(_apply_block_norm(block, "norm2", x), shift_mlp, scale_mlp))
+
+
+def dense_video_freqs(freqs: dict[str, Tensor]) -> Tensor:
+    """The video expert's 3-D RoPE (LeRobot's ``rope_apply``) as one complex factor per token (S, 1, d/2),
+    the form ``apply_dense_rope`` takes, so that a slice of the tokens can be rotated alone."""
+    grid = freqs["grid_sizes"]
+    if not bool((grid == grid[0]).all()):
+        raise ValueError(f"every sample must have the same latent grid, got {grid.tolist()}")
+    f, h, w = grid[0].tolist()
+    table = freqs["freqs"]  # (positions, d/2) complex
+    c = table.shape[1]
+    t_f, t_h, t_w = table.split([c - 2 * (c // 3), c // 3, c // 3], dim=1)
+    per_token = torch.cat(
+        [
+            t_f[:f].view(f, 1, 1, -1).expand(f, h, w, -1),
+            t_h[:h].view(1, h, 1, -1).expand(f, h, w, -1),
+            t_w[:w].view(1, 1, w, -1).expand(f, h, w, -1),
+        ],
+        dim=-1,
+    )  # (f, h, w, d/2)
+    return per_token.reshape(f * h * w, 1, -1)
+
+
+@dataclass
+class CurrentFrameCache:
+    """What stays the same across the Euler steps of one chunk, computed at its first step.
+
+    The current latent frame is given (not sampled), its tokens sit at flow time 0 and see only
+    themselves (first-frame-causal), so at every layer their keys and values, and their output, do
+    not change from step to step; nor do each expert's cross-attention keys and values of the
+    text (+ proprio + progress) context. ``keys[l]``, ``values[l]`` (B, n_current, D_video) with RoPE
+    applied; ``cross[l][expert]`` (K, V) (B, L_ctx, D); ``h_current`` (B, n_current, D_video), the
+    current rows after the last layer (what the video head reads)."""
+
+    n_current: int
+    keys: list[Tensor]
+    values: list[Tensor]
+    cross: list[dict[str, tuple[Tensor, Tensor]]]
+    h_current: Tensor
 
 
 class ProWAMMoT(MoT):
@@ -224,6 +346,82 @@ class ProWAMMoT(MoT):
                 t_mod_all=t_mod_all,
             )
         return tokens_all
+
+    @staticmethod
+    def _n_current(attention_mask: Tensor, video_freqs: dict[str, Tensor]) -> int:
+        grid = video_freqs["grid_sizes"][0].tolist()  # [f, h, w] latent patches
+        n_current = int(grid[1] * grid[2])
+        if attention_mask[:n_current, n_current:].any():
+            raise ValueError(
+                "the KV cache needs the current frame's tokens to see only themselves (first-frame-causal)"
+            )
+        return n_current
+
+    @torch.no_grad()
+    def prefill_current(
+        self, video_pre: dict[str, Any], action_pre: dict[str, Any], attention_mask: Tensor
+    ) -> CurrentFrameCache:
+        """Run the current frame's tokens through every layer once (from LeRobot's ``pre_dit`` states of
+        one step) and keep what ``forward_cached`` reuses at every step of the chunk."""
+        n = self._n_current(attention_mask, video_pre["freqs"])
+        x = video_pre["tokens"][:, :n]  # (B, n, D_video)
+        freqs = dense_video_freqs(video_pre["freqs"])[:n]
+        contexts = {"video": video_pre["context"], "action": action_pre["context"]}
+        keys, values, cross = [], [], []
+        for layer in self.layers:
+            x, k, v, kv = layer(mode="current_prefill", x=x, freqs=freqs, t_mod=video_pre["t_mod"][:, :n],
+                                contexts=contexts, context_mask=video_pre["context_mask"][:, :n])  # fmt: skip
+            keys.append(k)
+            values.append(v)
+            cross.append(kv)
+        return CurrentFrameCache(n, keys, values, cross, x)
+
+    @torch.no_grad()
+    def forward_cached(
+        self,
+        video_pre: dict[str, Any],
+        action_pre: dict[str, Any],
+        attention_mask: Tensor,
+        cache: CurrentFrameCache,
+        future_bias: FutureBias | Modulation | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """``forward`` with the current frame from ``cache``: only the future video and the action rows are
+        computed. Returns the video tokens (B, S, D_video), current rows from the cache, and the action
+        tokens (B, H_a, D_action), as ``forward``'s ``tokens_all`` would hold them."""
+        future_bias = future_bias if future_bias is not None else self._active_bias
+        mod = None
+        if future_bias is not None:
+            mod = future_bias if isinstance(future_bias, Modulation) else Modulation(future_bias)
+        n = cache.n_current
+        h_future, h_action = video_pre["tokens"][:, n:], action_pre["tokens"]  # (B, F, D_v), (B, H_a, D_a)
+        n_video = video_pre["tokens"].shape[1]
+        total = n_video + h_action.shape[1]
+        if attention_mask.shape != (total, total) or attention_mask.dtype != torch.bool:
+            raise ValueError(
+                f"attention_mask must be a boolean ({total}, {total}) mask, got {tuple(attention_mask.shape)}"
+            )
+        freqs = {"video": dense_video_freqs(video_pre["freqs"])[n:], "action": action_pre["freqs"]}
+        t_mod = {"video": video_pre["t_mod"][:, n:], "action": action_pre["t_mod"]}
+        context_mask = {"video": video_pre["context_mask"][:, n:], "action": action_pre["context_mask"]}
+        action_rows, future_cols, current_cols = slice(n_video, total), slice(n, n_video), slice(0, n)
+        for layer_idx, layer in enumerate(self.layers):
+            rows_mask = attention_mask[n:]  # (F + H_a, L)
+            if mod is not None:
+                log_beta = mod.future(layer_idx, h_future)  # (B, F)
+                if log_beta.shape != h_future.shape[:2]:
+                    raise ValueError(
+                        f"future_bias({layer_idx}, h) must return {tuple(h_future.shape[:2])}, "
+                        f"got {tuple(log_beta.shape)}"
+                    )
+                log_eta = mod.current(layer_idx) if mod.current is not None else None  # (B,)
+                rows_mask = future_bias_mask(
+                    attention_mask, log_beta, action_rows, future_cols, mod.path, current_cols, log_eta
+                )[:, :, n:]  # (B, 1, F + H_a, L)
+            h_future, h_action = layer(mode="joint_cached", h_future=h_future, h_action=h_action, freqs=freqs,
+                                       t_mod=t_mod, context_mask=context_mask, k_current=cache.keys[layer_idx],
+                                       v_current=cache.values[layer_idx], cross=cache.cross[layer_idx],
+                                       rows_mask=rows_mask)  # fmt: skip
+        return torch.cat([cache.h_current, h_future], dim=1), h_action
 
 
 # ---------------------------------------------------------------------------------------------
@@ -617,11 +815,15 @@ class FastWAMBackbone(FastWAM):
         num_inference_steps: int = 10,
         seed: int | None = None,
         sigma_shift: float | None = None,
+        kv_cache: bool = True,
     ) -> dict[str, Tensor]:
         """One action chunk by joint Euler sampling of future latents and actions (LeRobot's
         schedulers and ``_predict_joint_noise``), the bias callback called at every layer of
         every step: ``first_frame`` (B, 3, H, W) in [0, 1], ``context`` (B, L, text_dim),
-        ``context_mask`` (B, L) -> ``action`` (B, H_a, A) and ``video_latents`` (B, z, T', h, w)."""
+        ``context_mask`` (B, L) -> ``action`` (B, H_a, A) and ``video_latents`` (B, z, T', h, w).
+
+        With ``kv_cache`` the current frame's rows and the cross-attention keys and values of the
+        context are computed at the first step only (``CurrentFrameCache``); the chunk is the same."""
         if first_frame.ndim != 4 or first_frame.shape[1] != 3:
             raise ValueError(f"first_frame must be (B, 3, H, W), got {tuple(first_frame.shape)}")
         if num_video_frames < 5 or (num_video_frames - 1) % self.vae.temporal_downsample_factor:
@@ -648,21 +850,56 @@ class FastWAMBackbone(FastWAM):
         steps_a, deltas_a = self.infer_action_scheduler.build_inference_schedule(
             num_inference_steps, device=device, dtype=dtype, shift_override=sigma_shift
         )
+        cache: CurrentFrameCache | None = None
         with self.mot.using_future_bias(future_bias):
             for t_v, d_v, t_a, d_a in zip(steps_v, deltas_v, steps_a, deltas_a, strict=True):
-                pred_video, pred_action = self._predict_joint_noise(
-                    latents_video=latents_video,
-                    latents_action=latents_action,
-                    timestep_video=t_v.expand(b),
-                    timestep_action=t_a.expand(b),
-                    context=context,
-                    context_mask=context_mask,
-                    fuse_vae_embedding_in_latents=fuse,
-                )
+                if kv_cache:
+                    pred_video, pred_action, cache = self._predict_joint_noise_cached(
+                        latents_video, latents_action, t_v.expand(b), t_a.expand(b), context, context_mask, fuse, cache
+                    )
+                else:
+                    pred_video, pred_action = self._predict_joint_noise(
+                        latents_video=latents_video,
+                        latents_action=latents_action,
+                        timestep_video=t_v.expand(b),
+                        timestep_action=t_a.expand(b),
+                        context=context,
+                        context_mask=context_mask,
+                        fuse_vae_embedding_in_latents=fuse,
+                    )
                 latents_video = self.infer_video_scheduler.step(pred_video, d_v, latents_video)
                 latents_action = self.infer_action_scheduler.step(pred_action, d_a, latents_action)
                 latents_video[:, :, :1] = current  # the current frame is given, not sampled
         return {"action": latents_action.float(), "video_latents": latents_video.float()}
+
+    def _predict_joint_noise_cached(
+        self,
+        latents_video: Tensor,
+        latents_action: Tensor,
+        timestep_video: Tensor,
+        timestep_action: Tensor,
+        context: Tensor,
+        context_mask: Tensor,
+        fuse_vae_embedding_in_latents: bool,
+        cache: CurrentFrameCache | None,
+    ) -> tuple[Tensor, Tensor, CurrentFrameCache]:
+        """LeRobot's ``_predict_joint_noise`` through ``ProWAMMoT.forward_cached``; fills ``cache`` if None."""
+        video_pre = self.video_expert.pre_dit(x=latents_video, timestep=timestep_video, context=context,
+                                              context_mask=context_mask,
+                                              fuse_vae_embedding_in_latents=fuse_vae_embedding_in_latents)  # fmt: skip
+        action_pre = self.action_expert.pre_dit(
+            action_tokens=latents_action, timestep=timestep_action, context=context, context_mask=context_mask
+        )
+        attention_mask = self._build_mot_attention_mask(
+            video_seq_len=video_pre["tokens"].shape[1],
+            action_seq_len=action_pre["tokens"].shape[1],
+            video_tokens_per_frame=int(video_pre["meta"]["tokens_per_frame"]),
+            device=video_pre["tokens"].device,
+        )
+        if cache is None:
+            cache = self.mot.prefill_current(video_pre, action_pre, attention_mask)
+        h_video, h_action = self.mot.forward_cached(video_pre, action_pre, attention_mask, cache)
+        return self.video_expert.post_dit(h_video, video_pre), self.action_expert.post_dit(h_action, action_pre), cache
 
 
 # ---------------------------------------------------------------------------------------------

@@ -183,6 +183,53 @@ def test_inference_chunk_shape_seed_and_bias() -> None:
     assert not torch.allclose(closed["action"], out["action"], atol=1e-4)
 
 
+def _tanh_bias(layer: int, h: torch.Tensor) -> torch.Tensor:
+    return torch.tanh(h.float().mean(-1)) * (layer + 1)  # depends on the future states at each layer
+
+
+@pytest.mark.parametrize(
+    "bias",
+    [
+        None,
+        _tanh_bias,
+        Modulation(_tanh_bias, "all_future"),
+        Modulation(_tanh_bias, "action_visual", lambda layer: torch.full((B,), -0.5 - layer)),
+    ],
+    ids=["no-bias", "action_future", "all_future", "action_visual"],
+)
+def test_kv_cached_chunk_equals_uncached(bias: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = tiny_fastwam_backbone(progress_dim=6)
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():  # Wan zero-initialises its head: give the future latents a non-zero velocity
+        for p in model.parameters():
+            if not p.abs().any():
+                p.copy_(0.05 * torch.randn(p.shape, generator=g))
+    s = sample(progress_dim=6)
+    args = (s["video"][:, :, 0], s["context"], s["context_mask"])
+    kw = {"action_horizon": H_A, "num_video_frames": 9, "num_inference_steps": 4, "seed": 0,
+          "progress": s["progress"], "future_bias": bias}  # fmt: skip
+    plain = model.infer_chunk(*args, **kw, kv_cache=False)
+    prefills: list[int] = []
+    prefill = model.mot.prefill_current
+    monkeypatch.setattr(model.mot, "prefill_current", lambda *a: prefills.append(1) or prefill(*a))
+    cached = model.infer_chunk(*args, **kw, kv_cache=True)
+    assert prefills == [1]  # the current frame and the context keys once per chunk, not per step
+    torch.testing.assert_close(cached["action"], plain["action"], rtol=0, atol=1e-5)
+    torch.testing.assert_close(cached["video_latents"], plain["video_latents"], rtol=0, atol=1e-5)
+    one_step = model.infer_chunk(*args, **{**kw, "num_inference_steps": 1}, kv_cache=False)
+    assert (plain["video_latents"] - one_step["video_latents"]).abs().max() > 1e-2  # the test is not vacuous
+    assert (plain["action"] - one_step["action"]).abs().max() > 1e-2
+
+
+def test_kv_cache_refuses_a_current_frame_that_sees_more() -> None:
+    model = tiny_fastwam_backbone()
+    kwargs, nv, na, tpf = mot_inputs(model)
+    video = {"tokens": kwargs["embeds_all"]["video"], "freqs": kwargs["freqs_all"]["video"]}
+    mask = torch.ones(nv + na, nv + na, dtype=torch.bool)  # a bidirectional video mask
+    with pytest.raises(ValueError, match="current frame's tokens to see only themselves"):
+        model.mot.prefill_current(video, {}, mask)
+
+
 def test_missing_pretrained_paths_are_named(tmp_path: Path) -> None:
     base = tmp_path / "fastwam_base"
     with pytest.raises(WeightsNotFoundError, match=re.escape(str(base / "model.safetensors"))):
