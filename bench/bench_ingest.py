@@ -145,7 +145,7 @@ def throughput(tmp: Path, bags: int, seconds: float) -> None:
             print(f"floors of one {seconds:.0f} s bag: read + deserialize {read_s:.2f} s, decode {decode_s:.2f} s, "
                   f"encode (LeRobot's settings) {encode_s:.2f} s = {floors[0]:.2f} s")  # fmt: skip
     start = measure([sys.executable, "-c", "import prowam_cli.ingest, prowam_data.export.ingest, "
-                     "lerobot.datasets.lerobot_dataset"])  # fmt: skip
+                     "lerobot.datasets.lerobot_dataset"], sample_tree=False)  # fmt: skip
     split = import_split()
     ours = sum(v for k, v in split.items() if k.startswith("prowam"))
     lerobot = split.get("lerobot", 0.0)
@@ -154,7 +154,7 @@ def throughput(tmp: Path, bags: int, seconds: float) -> None:
           f"LeRobot {lerobot:.2f} s, the rest (torch, datasets, av, ...) {rest:.2f} s")  # fmt: skip
     for label, srcs, floor in (("1 bag", paths[:1], floors[0]), (f"{bags} bags", paths, sum(floors))):
         out = tmp / f"out_{len(srcs)}"
-        r = measure(prowam("ingest", *srcs, "--mapping", mapping, "--out", out, "--no-progress"))
+        r = measure(prowam("ingest", *srcs, "--mapping", mapping, "--out", out, "--no-progress"), sample_tree=False)
         bound = 1.5 * (floor + start.wall_s)
         print(f"ingest {label:<8} in one command: {r.wall_s:6.1f} s wall, {r.cpu_s:.0f} CPU-s, "
               f"peak RSS {r.rss_max_mb} MB; "

@@ -184,8 +184,13 @@ def _tree_kb(root_pid: int) -> tuple[int, int]:
     return total, pss
 
 
-def measure(cmd: list[str]) -> Run:
-    """Run ``cmd`` under a probe process; wall time, CPU time and peak RSS of everything it starts."""
+def measure(cmd: list[str], sample_tree: bool = True) -> Run:
+    """Run ``cmd`` under a probe process; wall time, CPU time and peak RSS of everything it starts.
+
+    ``sample_tree`` also samples the summed RSS and PSS of the process tree every 50 ms (what
+    ``--workers N`` share); that walk of /proc costs up to half a core of a 2-core machine and
+    holds the measured processes' memory-map locks, so timings that need no PSS turn it off
+    (``Run.rss_tree_mb`` and ``pss_tree_mb`` are 0 then; ``rss_max_mb`` comes from the kernel)."""
     proc = subprocess.Popen(
         [sys.executable, "-c", _PROBE, *cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -198,9 +203,11 @@ def measure(cmd: list[str]) -> Run:
             time.sleep(0.05)
 
     sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
+    if sample_tree:
+        sampler.start()
     out, err = proc.communicate()
-    sampler.join()
+    if sample_tree:
+        sampler.join()
     dt, cpu, rss_kb, rc = out.split()[-4:]
     if rc != "0" or proc.returncode != 0:
         raise SystemExit(f"failed ({rc}): {' '.join(cmd)}\n{err[-3000:]}")

@@ -28,7 +28,7 @@ import multiprocessing
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,8 +37,8 @@ from tqdm import tqdm
 
 from prowam_data import __version__
 from prowam_data.constants import DEFAULT_REPO_PREFIX, PROWAM_META_FILE, PROWAM_META_VERSION
-from prowam_data.export.episode import EpisodeError, iter_frames, read_episode
-from prowam_data.export.lerobot_export import write_episode_dataset
+from prowam_data.export.episode import Episode, EpisodeError, iter_frames, read_episode
+from prowam_data.export.lerobot_export import preload_lerobot, write_episode_dataset
 from prowam_data.export.parts import LogPart, log_parts, open_part, whole
 from prowam_data.fsutil import exclusive_lock, replace_dir, write_json_atomic
 from prowam_data.mapping import Mapping, MappingError
@@ -133,9 +133,28 @@ def shard_name(index: int) -> str:
     return f"{index:06d}"
 
 
-def ingest_one(index: int, source: Path | LogPart, mapping: Mapping, shards: Path, repo_id: str) -> dict[str, Any]:
+FirstPass = tuple[list[dict[str, Any]], Episode]  # the log's digests and its episode's first pass
+
+
+def first_pass(part: LogPart, mapping: Mapping) -> FirstPass:
+    """What an episode needs before its images: the log's digests and ``read_episode`` (numeric streams,
+    stamps, task). Raises what they raise; no side effects, so it may run ahead in another process."""
+    digests = file_digests(part.source)
+    with open_part(part, mapping) as reader:
+        return digests, read_episode(reader, mapping, part.window)
+
+
+def ingest_one(
+    index: int,
+    source: Path | LogPart,
+    mapping: Mapping,
+    shards: Path,
+    repo_id: str,
+    first: Callable[[], FirstPass] | None = None,
+) -> dict[str, Any]:
     """Write one episode (a whole log, or one planned part of it) as the finalized shard ``shards/<index>``.
 
+    ``first``, if given, returns the episode's ``first_pass`` (computed ahead, see ``_Prefetcher``).
     Returns its summary. Raises IngestError naming the episode on any bad input; nothing is left behind then.
     """
     part = source if isinstance(source, LogPart) else whole(Path(source))
@@ -143,10 +162,9 @@ def ingest_one(index: int, source: Path | LogPart, mapping: Mapping, shards: Pat
     tmp = shards / f"{shard_name(index)}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        digests = file_digests(part.source)
+        digests, episode = first() if first is not None else first_pass(part, mapping)
         with open_part(part, mapping) as reader:
             fmt = reader.format
-            episode = read_episode(reader, mapping, part.window)
             features = write_episode_dataset(
                 tmp, f"{repo_id}_{shard_name(index)}", mapping, episode, iter_frames(reader, mapping, episode)
             )
@@ -244,15 +262,84 @@ def quiet_worker() -> None:
         logging.getLogger(noisy).setLevel(logging.ERROR)
 
 
+PREFETCH_EPISODES = 4  # first passes computed ahead of the episode being encoded
+READ_AHEAD_MIN_BYTES = 16 << 20  # smaller inputs: the helper's start (about 1 s of imports) costs more than it hides
+
+
+class _Prefetcher:
+    """The next episodes' ``first_pass`` in one helper process, ahead of the one this process encodes.
+
+    With one worker, an episode's first pass (reading and converting every numeric message, in
+    Python) and its LeRobot writing would otherwise run one after the other; in a helper process
+    the first passes overlap with the encoding and, at the start, with this process's import of
+    LeRobot. Used for several episodes of at least ``READ_AHEAD_MIN_BYTES`` of logs together. At
+    most ``PREFETCH_EPISODES`` results wait at a time. If the helper dies, the first pass is done
+    here instead.
+    """
+
+    def __init__(self, todo: list[tuple[int, LogPart]], mapping: Mapping) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._pool = cf.ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=quiet_worker)
+        self._mapping = mapping
+        self._parts = [part for _, part in todo]
+        self._futures: dict[int, cf.Future[FirstPass]] = {}
+        self._next = 0
+        self._broken = False
+        self._fill()
+
+    def _fill(self) -> None:
+        while not self._broken and self._next < len(self._parts) and len(self._futures) < PREFETCH_EPISODES:
+            try:
+                self._futures[self._next] = self._pool.submit(first_pass, self._parts[self._next], self._mapping)
+            except cf.process.BrokenProcessPool:
+                self._broken = True
+                return
+            self._next += 1
+
+    def result(self, k: int) -> FirstPass:
+        """The first pass of the k-th episode of ``todo`` (in order); raises what ``first_pass`` raised."""
+        fut = self._futures.pop(k, None)
+        try:
+            if fut is not None:
+                try:
+                    return fut.result()
+                except cf.process.BrokenProcessPool:
+                    self._broken = True
+                    logger.warning("the read-ahead process died; reading %s here", self._parts[k].name)
+            return first_pass(self._parts[k], self._mapping)
+        finally:
+            self._fill()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _input_bytes(todo: list[tuple[int, LogPart]]) -> int:
+    """Bytes of the distinct logs (files, or every file of a bag directory) behind ``todo``."""
+    total = 0
+    for log in {part.source for _, part in todo}:
+        files = (p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
+        total += sum(p.stat().st_size for p in files)
+    return total
+
+
 def _run_shards(
     todo: list[tuple[int, LogPart]], mapping: Mapping, shards: Path, opts: IngestOptions
 ) -> Iterator[tuple[int, LogPart, dict[str, Any] | IngestError]]:
     if opts.workers == 1 or len(todo) <= 1:
-        for index, src in todo:
-            try:
-                yield index, src, ingest_one(index, src, mapping, shards, opts.repo_id)
-            except IngestError as err:
-                yield index, src, err
+        ahead = _Prefetcher(todo, mapping) if len(todo) > 1 and _input_bytes(todo) >= READ_AHEAD_MIN_BYTES else None
+        try:
+            if ahead is not None:
+                preload_lerobot()  # while the helper reads the first episodes
+            for k, (index, src) in enumerate(todo):
+                first = (lambda k=k: ahead.result(k)) if ahead is not None else None
+                try:
+                    yield index, src, ingest_one(index, src, mapping, shards, opts.repo_id, first)
+                except IngestError as err:
+                    yield index, src, err
+        finally:
+            if ahead is not None:
+                ahead.close()
         return
     ctx = multiprocessing.get_context("spawn")  # torch and encoder threads do not survive fork
     with cf.ProcessPoolExecutor(max_workers=opts.workers, mp_context=ctx, initializer=quiet_worker) as pool:

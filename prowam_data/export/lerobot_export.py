@@ -86,6 +86,13 @@ def _check_video_lengths(root: Path, features: dict[str, dict[str, Any]], frames
                 raise EpisodeError(f"video {key}: the encoder wrote {n} of {frames} frames ({path.name})")
 
 
+def preload_lerobot() -> None:
+    """Import what ``write_episode_dataset`` imports (LeRobot's dataset package: seconds), ahead of the
+    first episode."""
+    from lerobot.configs.video import RGBEncoderConfig  # noqa: F401
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401
+
+
 def write_episode_dataset(
     root: Path,
     repo_id: str,
