@@ -52,11 +52,13 @@ def test_an_error_read_ahead_names_its_log(
     started: list[int] = []
     real = ingest_mod._Prefetcher.__init__
     monkeypatch.setattr(ingest_mod._Prefetcher, "__init__", lambda self, *a: started.append(1) or real(self, *a))
-    rc = main(["ingest", str(good), str(bad), "--mapping", str(mapping_file), "--out", str(out)])
+    rc = main(["ingest", str(good), str(bad), "--mapping", str(mapping_file), "--out", str(out), "--no-progress"])
     err = capsys.readouterr().err
     assert started == [1]  # the error came from the helper's first pass
     assert rc == 1
-    lines = err.strip().splitlines()
+    # datasets' "Map" bars of the good episode: the CLI silences them only when it is imported before
+    # tqdm, as in a real run, not in a test process where another module imported tqdm first
+    lines = [ln for ln in err.strip().splitlines() if "examples/s" not in ln]
     assert len(lines) == 1, err
     assert str(bad) in lines[0] and re.search(match, lines[0], flags=re.I), lines[0]
     assert not out.exists()
