@@ -48,8 +48,13 @@ def cpu_model() -> str:
 
 
 def prowam(*args: str | Path) -> list[str]:
-    """The command line of this environment's ``prowam`` with ``args``."""
-    return [str(Path(sys.executable).parent / "prowam"), *map(str, args)]
+    """The command line of this environment's ``prowam`` with ``args``.
+
+    The console script beside the interpreter (a virtual environment), else ``python -m
+    prowam_cli`` (prowam installed with ``pip --target``, as ``bench/device_check.sh`` does)."""
+    script = Path(sys.executable).parent / "prowam"
+    head = [str(script)] if script.is_file() else [sys.executable, "-m", "prowam_cli"]
+    return [*head, *map(str, args)]
 
 
 def rosbags_floor(path: Path) -> tuple[float, int]:

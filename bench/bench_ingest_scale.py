@@ -1,11 +1,12 @@
 """Ingest at scale: the ``--workers`` speed-up against its limits, and the memory of a ~2 GB bag.
 
 Part 1 writes ``--episodes`` generated logs (320x240 JPEG camera at 15 Hz, 9-joint
-JointState at 100 Hz) and times ``prowam ingest`` with ``--workers 1``, with
-``--workers 2`` and with datatrove's ``--executor local --tasks 2``. It prints each
-speed-up next to its limits: the CPU cores, and the video encoder alone (the same
-frames through PyAV with LeRobot's codec settings, measured here), whose time divided
-by the usable cores is the floor of any ingest.
+JointState at 100 Hz) and times ``prowam ingest`` with ``--workers 1`` and each other
+count of ``--workers`` (default 2), and with datatrove's ``--executor local --tasks N``
+(``--datatrove-tasks``, default 2; 0 skips it). It prints each speed-up next to its
+limits: the CPU cores, and the video encoder alone (the same frames through PyAV with
+LeRobot's codec settings, measured here), whose time divided by the usable cores is the
+floor of any ingest.
 
 Part 2 writes a ~``--big-gb`` GB bag, streaming (raw 640x480 rgb8 images at 30 Hz and
 a 500 Hz JointState, never more than one message in memory), ingests it and prints
@@ -15,6 +16,7 @@ of the children) and the sum over the process tree (sampled from /proc).
     .venv/bin/python bench/bench_ingest_scale.py                     # both parts, ~10 min on 2 cores
     .venv/bin/python bench/bench_ingest_scale.py --skip-big          # part 1 only
     .venv/bin/python bench/bench_ingest_scale.py --skip-speedup --big-format mcap --tmp /data/tmp
+    python3 bench/bench_ingest_scale.py --skip-big --episodes 16 --seconds 10 --workers 4 8 16 --datatrove-tasks 16
 """
 
 from __future__ import annotations
@@ -249,7 +251,7 @@ def encode_alone(frames: Iterator[np.ndarray], fps: int, out: Path) -> tuple[flo
 # ---------------------------------------------------------------- the two parts
 
 
-def speedup(tmp: Path, episodes: int, seconds: float) -> None:
+def speedup(tmp: Path, episodes: int, seconds: float, workers: list[int], datatrove_tasks: int) -> None:
     cores = os.cpu_count() or 1
     logs = tmp / "logs"
     t = time.perf_counter()
@@ -280,11 +282,10 @@ def speedup(tmp: Path, episodes: int, seconds: float) -> None:
         f"({imp.wall_s:.1f} s), {imp.rss_max_mb} MB RSS"
     )
     runs: dict[str, Run] = {}
-    configs = {
-        "--workers 1": ["--workers", "1"],
-        "--workers 2": ["--workers", "2"],
-        "--executor local --tasks 2": ["--executor", "local", "--tasks", "2"],
-    }
+    configs = {f"--workers {n}": ["--workers", str(n)] for n in sorted({1, *workers})}
+    if datatrove_tasks:
+        tasks = str(datatrove_tasks)
+        configs[f"--executor local --tasks {tasks}"] = ["--executor", "local", "--tasks", tasks]
     for name, extra in configs.items():
         out = tmp / f"out_{len(runs)}"
         runs[name] = measure(prowam("ingest", logs, "--mapping", mapping, "--out", out, "--no-progress", *extra))
@@ -298,14 +299,18 @@ def speedup(tmp: Path, episodes: int, seconds: float) -> None:
         )
     one = runs["--workers 1"]
     busy_one = one.cpu_s / one.wall_s
-    cpu_limit = min(2.0, cores / busy_one)
-    enc_floor = enc_cpu / min(2, cores)  # the encoder's CPU time spread over the usable cores
-    for name in ("--workers 2", "--executor local --tasks 2"):
+    for name, extra in configs.items():
+        if name == "--workers 1":
+            continue
+        n_par = int(extra[-1])  # workers or tasks
+        usable = min(n_par, cores, episodes)
+        cpu_limit = min(float(usable), cores / busy_one)
+        enc_floor = enc_cpu / usable  # the encoder's CPU time spread over the usable cores
         r = runs[name]
         print(
-            f"speed-up {name:<27} {one.wall_s / r.wall_s:.2f}x; limits: {min(2, cores)} workers on {cores} cores "
-            f"with one worker already keeping {busy_one:.2f} cores busy -> {cpu_limit:.2f}x; "
-            f"encode alone over {min(2, cores)} cores = {enc_floor:.1f} s floor, "
+            f"speed-up {name:<27} {one.wall_s / r.wall_s:.2f}x; limits: {n_par} workers on {cores} cores "
+            f"({episodes} episodes) with one worker already keeping {busy_one:.2f} cores busy -> {cpu_limit:.2f}x; "
+            f"encode alone over {usable} cores = {enc_floor:.1f} s floor, "
             f"this run {r.wall_s / enc_floor:.2f}x it"
         )
 
@@ -344,6 +349,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=8, help="episodes of the speed-up set (default 8)")
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each of them (default 20 s)")
+    ap.add_argument(
+        "--workers", type=int, nargs="+", default=[2], help="--workers counts timed against one (default 2)"
+    )
+    ap.add_argument(
+        "--datatrove-tasks", type=int, default=2, help="tasks of the datatrove executor run (default 2; 0 skips it)"
+    )
     ap.add_argument("--big-gb", type=float, default=2.0, help="size of the big log in GB (default 2)")
     ap.add_argument("--big-format", default="ros1", choices=("ros1", "mcap", "ros2-sqlite3", "ros2-mcap"))
     ap.add_argument("--tmp", type=Path, default=None, help="where to write (needs ~2.5x --big-gb free)")
@@ -363,7 +374,7 @@ def main() -> int:
         if not args.skip_big and free_gb < 2.5 * args.big_gb:
             raise SystemExit(f"{tmp}: {free_gb:.1f} GB free, the big log needs ~{2.5 * args.big_gb:.1f} GB (--tmp)")
         if not args.skip_speedup:
-            speedup(tmp, args.episodes, args.seconds)
+            speedup(tmp, args.episodes, args.seconds, args.workers, args.datatrove_tasks)
         if not args.skip_big:
             big(tmp, args.big_gb, args.big_format)
     return 0

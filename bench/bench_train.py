@@ -111,10 +111,11 @@ def bare_step(args: argparse.Namespace, model_cfg: object, train_cfg: object) ->
     dev = torch.device(args.device)
     episodes = load_episodes(args.dataset, None, tuple(model_cfg.image_size))
     enc = load_text_encoder(train_cfg.text_encoder)
-    model_cfg = dataclasses.replace(model_cfg, text_dim=enc.dim)
+    if not enc.learned:  # as the trainer: learned word embeddings keep the config's width
+        model_cfg = dataclasses.replace(model_cfg, text_dim=enc.dim)
     text = task_text(enc, episodes, args.dataset)
     win = WindowStream(episodes, train_cfg.batch_size, train_cfg.window, 0).at(0)
-    model = ProgressModel(model_cfg, episodes[0].prev_action.shape[1]).to(dev)
+    model = ProgressModel(model_cfg, episodes[0].prev_action.shape[1], text.vocab_size).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
     state = model.encoder.initial_state(train_cfg.batch_size, dev)
     start = time.perf_counter()
