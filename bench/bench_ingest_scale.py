@@ -35,7 +35,9 @@ from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
-import cv2
+os.environ.setdefault("SVT_LOG", "1")  # the encoder alone below: SVT-AV1 prints its whole config otherwise
+
+import cv2  # noqa: E402
 import numpy as np
 from _common import JOINTS, cpu_model, frames_of, mapping_text, prowam, rosbags_floor
 
