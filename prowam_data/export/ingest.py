@@ -96,14 +96,19 @@ def work_dir_for(out: Path) -> Path:
 _DIGESTS: dict[tuple[str, tuple[tuple[str, int, int], ...]], list[dict[str, Any]]] = {}
 
 
+def log_files(log: Path) -> list[Path]:
+    """The files of a log: the file itself, or every file of a bag directory (sorted), sqlite side files left out."""
+    files = sorted(p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
+    return [p for p in files if not p.name.endswith(("-wal", "-shm"))]  # sqlite side files come and go
+
+
 def file_digests(log: Path) -> list[dict[str, Any]]:
     """sha256 and size of a log file, or of every file of a bag directory.
 
     Remembered per process while the files' sizes and mtimes stay the same: the episodes
     cut from one log (HDF5 demos, split demonstrations) hash it once.
     """
-    files = sorted(p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
-    files = [p for p in files if not p.name.endswith(("-wal", "-shm"))]  # sqlite side files come and go
+    files = log_files(log)
     stats = tuple((str(p), (st := p.stat()).st_size, st.st_mtime_ns) for p in files)
     key = (str(log), stats)
     if key not in _DIGESTS:
@@ -316,11 +321,7 @@ class _Prefetcher:
 
 def _input_bytes(todo: list[tuple[int, LogPart]]) -> int:
     """Bytes of the distinct logs (files, or every file of a bag directory) behind ``todo``."""
-    total = 0
-    for log in {part.source for _, part in todo}:
-        files = (p for p in log.rglob("*") if p.is_file()) if log.is_dir() else [log]
-        total += sum(p.stat().st_size for p in files)
-    return total
+    return sum(p.stat().st_size for log in {part.source for _, part in todo} for p in log_files(log))
 
 
 def _run_shards(
