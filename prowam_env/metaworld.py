@@ -9,8 +9,9 @@ prowam_env.metaworld:prowam/Metaworld-pick-place-v3``, ``prowam_env.rollout.roll
 - ``image_size`` (optional): frames resized as ``prowam ingest`` resizes them for a mapping's
   ``width`` / ``height``, for a policy trained on a smaller copy of the frames (``--env-kwargs
   '{"image_size": 128}'``); ``render()`` keeps the evaluator's full frame;
-- a step cap, ``max_steps`` (default 180: 3 x the longest pick-place expert episode seen here, 59
-  steps), since LeRobot's wrapper runs every failed episode to Meta-World's 500 steps whatever
+- a step cap, ``max_steps`` (default 3 x the longest of the task's 50 expert demonstrations recorded by
+  ``scripts/record_metaworld.py`` from seed 0, ``EXPERT_STEPS_MAX``; 180 for a task not measured),
+  since LeRobot's wrapper runs every failed episode to Meta-World's 500 steps whatever
   ``episode_length`` says, 500 renders of about 0.2 s each on a CPU;
 - ``info["stages"]`` for the cumulative stage completion S_k, latched: ``grasp`` (both finger pads
   pressing on the object, Meta-World's ``touching_main_object``; its own ``grasp_success`` also
@@ -40,6 +41,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 IMAGE_KEY = f"{OBS_IMAGES_PREFIX}top"
 ID_PREFIX = "prowam/Metaworld-"
 DEFAULT_MAX_STEPS = 180
+# the longest of 50 successful expert demonstrations (scripts/record_metaworld.py --seed 0, 2026-12-22)
+EXPERT_STEPS_MAX = {"pick-place-v3": 62, "shelf-place-v3": 119, "push-v3": 75}
 
 
 class MetaworldTask(gym.Env):
@@ -50,7 +53,7 @@ class MetaworldTask(gym.Env):
     def __init__(
         self,
         task: str = "pick-place-v3",
-        max_steps: int = DEFAULT_MAX_STEPS,
+        max_steps: int | None = None,
         image_size: int | tuple[int, int] | list[int] | None = None,
     ) -> None:
         from lerobot.envs.metaworld import TASK_DESCRIPTIONS, MetaworldEnv
@@ -59,6 +62,8 @@ class MetaworldTask(gym.Env):
             raise EnvError(
                 f"unknown Meta-World task {task!r}; LeRobot knows {len(TASK_DESCRIPTIONS)} (e.g. pick-place-v3)"
             )
+        if max_steps is None:
+            max_steps = 3 * EXPERT_STEPS_MAX[task] if task in EXPERT_STEPS_MAX else DEFAULT_MAX_STEPS
         if max_steps < 1:
             raise EnvError(f"max_steps must be >= 1, got {max_steps}")
         # (H, W) the frames are resized to, as `prowam ingest` resizes with a mapping's width / height

@@ -69,6 +69,16 @@ def test_a_policy_that_never_moves_is_cut_at_max_steps_with_no_stage() -> None:
         MetaworldTask("pick-place-v3", max_steps=0)
 
 
+def test_the_default_step_cap_is_three_times_the_tasks_longest_demonstration() -> None:
+    from prowam_env.metaworld import DEFAULT_MAX_STEPS, EXPERT_STEPS_MAX
+
+    for task, expected in (("shelf-place-v3", 3 * EXPERT_STEPS_MAX["shelf-place-v3"]), ("reach-v3", DEFAULT_MAX_STEPS)):
+        env = gym.make(f"prowam/Metaworld-{task}").unwrapped
+        assert env.max_steps == expected
+        env.close()
+    assert EXPERT_STEPS_MAX["shelf-place-v3"] > EXPERT_STEPS_MAX["pick-place-v3"]  # a longer task, a longer cap
+
+
 def test_a_prowam_policy_trained_on_recorded_episodes_steps_lerobots_env(tmp_path) -> None:  # noqa: ANN001
     """Recorder -> ingest -> labels -> both stages (tiny) -> ProWAMPolicy stepping LeRobot's MetaworldEnv."""
     import sys
