@@ -15,8 +15,9 @@
 #    1000 (none used for a demonstration), frames resized as the dataset's were; each finished row's
 #    record is copied to docs/results/metaworld/ and rows recorded there are not run again.
 # Every step is skipped when its output is there (the recorder and the table resume themselves), so
-# rerunning the command after an interruption goes on where it stopped. Hours on 2 cores: about 20
-# minutes of rendering per task, then 35 minutes or more a ProWAM row and over an hour for ACT.
+# rerunning the command after an interruption goes on where it stopped. Hours on 2 cores: 11 to 22
+# minutes of recording per task on one core, 33 to 42 minutes a ProWAM row, 9 to 26 minutes of
+# evaluation per task and row, and over an hour of training for ACT.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 rows="${1:-prowam,joint,act}"
