@@ -17,7 +17,7 @@
 # Every step is skipped when its output is there (the recorder and the table resume themselves), so
 # rerunning the command after an interruption goes on where it stopped. Hours on 2 cores: 11 to 22
 # minutes of recording per task on one core, 33 to 42 minutes a ProWAM row, 9 to 26 minutes of
-# evaluation per task and row, and over an hour of training for ACT.
+# evaluation per task and row; ACT took 62 to 68 minutes of training at this budget on the sample.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 rows="${1:-prowam,joint,act}"
